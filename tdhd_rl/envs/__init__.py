@@ -1,0 +1,1 @@
+"""Simulated and hardware environments (the dual-arm surgical scene and its task suites)."""

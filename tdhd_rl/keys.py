@@ -1,0 +1,129 @@
+"""Every TensorDict key tdhd_rl reads or writes, in one place.
+
+The layout is torchrl's canonical VLA schema (:mod:`torchrl.data.vla.schema`): images under
+``("observation", "image", <camera>)`` as uint8 ``C x H x W``, proprioception at
+``("observation", "state")``, the instruction at the root as ``"language_instruction"`` and the
+policy output under ``"vla_action"``. Constants that torchrl already defines are imported from it,
+not re-spelled, so torchrl's VLA policies (:class:`~torchrl.modules.vla.VLAWrapperBase`), datasets
+and transforms (:meth:`~torchrl.envs.transforms.MultiAction.from_vla`,
+:class:`~torchrl.envs.transforms.ActionChunkTransform`) read and write the same entries as ours.
+
+Every constructor in the project takes its keys as keyword arguments defaulting to these.
+"""
+from __future__ import annotations
+
+from torchrl.data.vla.schema import (
+    ACTION_CHUNK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    IMAGE_KEY,
+    INSTRUCTION_KEY,
+    OBSERVATION_KEY,
+    STATE_KEY,
+    VLA_ACTION_KEY,
+)
+
+__all__ = [
+    "ACTION",
+    "ACTION_IS_PAD",
+    "CAMERAS",
+    "CHUNK",
+    "DEPTH",
+    "DIVERGENCE",
+    "DONE",
+    "EXEC",
+    "EXEC_DIVERGENCE",
+    "EXEC_LEN",
+    "EXEC_REQUESTED",
+    "EXEC_STEPS",
+    "EXEC_TRACE",
+    "EXTERIOR",
+    "IMAGE",
+    "INSTRUCTION",
+    "INSTRUMENT",
+    "JOINT_POS",
+    "LEFT_WRIST",
+    "NOISE",
+    "OBSERVATION",
+    "PRIVILEGED",
+    "RENDER",
+    "REWARD",
+    "RIGHT_WRIST",
+    "SAFETY",
+    "SAMPLES",
+    "STAGE",
+    "STATE",
+    "SUCCESS",
+    "TCP_POSE",
+    "TERMINATED",
+    "TRUNCATED",
+    "VLA_ACTION",
+    "camera_key",
+    "depth_key",
+    "success_key",
+]
+
+# -- torchrl canonical VLA schema ------------------------------------------------------------
+OBSERVATION = OBSERVATION_KEY  #: root of the observation sub-tensordict
+IMAGE = IMAGE_KEY  #: ("observation", "image"): one uint8 C x H x W entry per camera below it
+STATE = STATE_KEY  #: ("observation", "state"): proprioception, concatenated (order in envs docs)
+INSTRUCTION = INSTRUCTION_KEY  #: "language_instruction": the current stage's text
+ACTION = ACTION_KEY  #: "action": one per-step env action (14-D for the dual-arm envs)
+VLA_ACTION = VLA_ACTION_KEY  #: "vla_action": root of the policy output
+CHUNK = ACTION_CHUNK_KEY  #: ("vla_action", "chunk"): the chunk to execute, [*B, H, A]
+ACTION_IS_PAD = ACTION_IS_PAD_KEY  #: "action_is_pad": [*B, H] chunk steps past an episode end
+
+# -- policy outputs beside the chunk -----------------------------------------------------------
+#: K sampled trajectories of one chunk, [*B, K, H, A]; sample 0 is the primary trajectory A1.
+SAMPLES = (VLA_ACTION_KEY, "samples")
+#: the initial noises the sampler integrated, [*B, K, H, A] (z1, z1 + eps * eta_k, ...).
+NOISE = (VLA_ACTION_KEY, "noise")
+#: number of leading chunk actions to execute, int64 [*B] (written by a horizon strategy).
+EXEC_LEN = (VLA_ACTION_KEY, "exec_len")
+#: step-wise divergence between the sampled trajectories, float [*B, H].
+DIVERGENCE = (VLA_ACTION_KEY, "divergence")
+
+# -- named parts of the dual-arm observation -------------------------------------------------
+EXTERIOR = "exterior"  #: exterior RGB-D camera (RGB under IMAGE, depth under DEPTH)
+LEFT_WRIST = "left_wrist"  #: left wrist RGB camera
+RIGHT_WRIST = "right_wrist"  #: right wrist RGB camera
+CAMERAS = (EXTERIOR, LEFT_WRIST, RIGHT_WRIST)
+DEPTH = (OBSERVATION_KEY, "depth")  #: float32 1 x H x W depth maps in metres, per camera
+JOINT_POS = (OBSERVATION_KEY, "joint_pos")  #: [12] joint positions, left arm then right arm
+TCP_POSE = (OBSERVATION_KEY, "tcp_pose")  #: [12] per arm position (3) + rotation vector (3)
+INSTRUMENT = (OBSERVATION_KEY, "instrument")  #: [4] the four instrument motor readings
+STAGE = (OBSERVATION_KEY, "stage")  #: int64 index of the current suite stage
+PRIVILEGED = "privileged"  #: simulator-only state for experts and success checks
+
+# -- env outputs ------------------------------------------------------------------------------
+REWARD = "reward"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+SUCCESS = "success"  #: ("success", <stage>) bool [*B, 1]: the stage's predicate this step
+SAFETY = "safety"  #: ("safety", <flag>) bool: a command was clamped by the safety layer
+
+# -- chunk execution -------------------------------------------------------------------------
+#: bool [*B] state entry: an env that declares it in its state spec renders its cameras only
+#: where it is True (or on done); the chunk executor sets it on each env's last executed step.
+RENDER = "render_observation"
+EXEC = "exec"  #: root of what the execution layer reports on every outer (chunk) step
+EXEC_STEPS = (EXEC, "steps")  #: int64 [*B]: base-env steps actually executed this chunk
+EXEC_REQUESTED = (EXEC, "exec_len")  #: int64 [*B]: the length a strategy asked for
+EXEC_DIVERGENCE = (EXEC, "divergence")  #: float [*B, H]: the divergence the strategy measured
+EXEC_TRACE = (EXEC, "trace")  #: per-step trace [*B, H, ...]: action, reward, valid, success
+
+
+def camera_key(camera: str) -> tuple[str, str, str]:
+    """The RGB image key of ``camera``: ``("observation", "image", camera)``."""
+    return (*IMAGE_KEY, camera)
+
+
+def depth_key(camera: str) -> tuple[str, str, str]:
+    """The depth key of ``camera``: ``("observation", "depth", camera)``."""
+    return (*DEPTH, camera)
+
+
+def success_key(stage: str) -> tuple[str, str]:
+    """The success key of a stage: ``("success", stage)``."""
+    return (SUCCESS, stage)

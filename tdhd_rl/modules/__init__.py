@@ -1,0 +1,1 @@
+"""Policy modules (prefix encoder, action expert, flow-matching sampler)."""

@@ -1,0 +1,26 @@
+"""Execution-horizon strategies and the chunk executor, as TorchRL transforms.
+
+>>> from tdhd_rl.transforms import TDHDTransform, FixedHorizon, ChunkExecutor, select_horizon
+"""
+from tdhd_rl.transforms.chunk_executor import ChunkExecutor
+from tdhd_rl.transforms.fixed_horizon import FixedHorizon
+from tdhd_rl.transforms.horizon_rule import (
+    calibrate_thresholds,
+    select_horizon,
+    trajectory_divergence,
+    validate_rule_parameters,
+)
+from tdhd_rl.transforms.strategy import HorizonStrategy, samples_divergence
+from tdhd_rl.transforms.tdhd import TDHDTransform
+
+__all__ = [
+    "ChunkExecutor",
+    "FixedHorizon",
+    "HorizonStrategy",
+    "TDHDTransform",
+    "calibrate_thresholds",
+    "samples_divergence",
+    "select_horizon",
+    "trajectory_divergence",
+    "validate_rule_parameters",
+]

@@ -1,0 +1,319 @@
+"""Execute a per-env number of leading actions of an action chunk inside one TorchRL step."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from tdhd_rl import keys
+
+__all__ = ["ChunkExecutor"]
+
+
+class ChunkExecutor(Transform):
+    """Step the base env ``exec_len[b]`` times per env ``b`` with the leading actions of a chunk.
+
+    The env below takes one action per step; the transformed env takes a whole chunk
+    ``("vla_action", "chunk")`` ``[*B, H, A]`` plus ``("vla_action", "exec_len")`` int64 ``[*B]``
+    (written by a strategy: :class:`~tdhd_rl.transforms.TDHDTransform`,
+    :class:`~tdhd_rl.transforms.FixedHorizon`). One outer step executes, for every env of a batch
+    (vectorized, :class:`~torchrl.envs.SerialEnv`, :class:`~torchrl.envs.ParallelEnv`), its own
+    number of actions, so envs that replan sooner do not wait for envs that commit longer:
+
+    - an env stops early on its own done (later actions of its chunk are dropped);
+    - rewards are summed over the executed steps; every success entry (``("success", <stage>)``
+      by default, any boolean leaf under ``"success"``) is OR-ed over them;
+    - ``("exec", "steps")`` reports how many actions each env actually executed;
+    - with ``trace=True``, ``("exec", "trace", ...)`` ``[*B, H, ...]`` keeps the per-step
+      action, reward, success entries and a ``valid`` mask, for evaluation;
+    - when the env below declares ``"render_observation"`` in its state spec, it is set to True
+      only on each env's last requested step, so cameras render where an observation is needed
+      (envs without that entry render every step and work all the same);
+    - a chunk of the wrong shape, a non-integer or out-of-range length, or a non-finite action
+      among the ones to execute raises before anything reaches the env.
+
+    Envs that are done or finished their chunk are masked with TorchRL's ``"_step"`` partial-step
+    entry; batched envs honour it natively, a vectorized env must honour it in its ``_step`` (as
+    :class:`~tdhd_rl.testing.MockDualArmEnv` does).
+
+    Why not :class:`~torchrl.envs.transforms.MultiAction`: it executes one chunk length for the
+    whole batch, and its step loop fixes each step's partial-step mask before the action is
+    written, so a per-env length cannot be expressed through it. This class keeps its contract
+    (same chunk key, same partial-step and done handling, last step executed by the outer
+    ``env.step``) and adds the per-env length.
+
+    Args:
+        horizon (int): chunk length H, so that the specs are static (``check_env_specs``).
+
+    Keyword Args:
+        trace (bool): keep the per-step trace. Defaults to False.
+        success_keys (list of NestedKey, optional): success entries to OR over the executed
+            steps. Defaults to every boolean observation leaf under ``"success"``.
+        action_key, chunk_key, exec_len_key: the keys (:mod:`tdhd_rl.keys`).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from tdhd_rl.testing import MockDualArmEnv
+        >>> env = TransformedEnv(MockDualArmEnv(batch_size=[2]), ChunkExecutor(horizon=8))
+        >>> td = env.reset()
+        >>> td["vla_action", "chunk"] = torch.zeros(2, 8, 14)
+        >>> td["vla_action", "exec_len"] = torch.tensor([3, 8])
+        >>> env.step(td)["next", "exec", "steps"]
+        tensor([3, 8])
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        *,
+        trace: bool = False,
+        success_keys: list[NestedKey] | None = None,
+        action_key: NestedKey = keys.ACTION,
+        chunk_key: NestedKey = keys.CHUNK,
+        exec_len_key: NestedKey = keys.EXEC_LEN,
+    ):
+        if isinstance(horizon, bool) or not isinstance(horizon, int):
+            raise TypeError(f"horizon must be an integer, got {horizon!r}.")
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}.")
+        super().__init__()
+        self.horizon = horizon
+        self.trace = bool(trace)
+        self._success_keys = None if success_keys is None else list(success_keys)
+        self.action_key = action_key
+        self.chunk_key = chunk_key
+        self.exec_len_key = exec_len_key
+        self._state: dict | None = None
+        self._final: tuple | None = None
+
+    # -- keys of the env below ----------------------------------------------------------------
+    @property
+    def success_keys(self) -> list[NestedKey]:
+        if self._success_keys is None:
+            spec = self.parent.full_observation_spec
+            found = []
+            for key in spec.keys(True, True):
+                path = (key,) if isinstance(key, str) else key
+                if path[0] == keys.SUCCESS and spec[key].dtype == torch.bool:
+                    found.append(key)
+            self._success_keys = found
+        return self._success_keys
+
+    def _honours_render(self) -> bool:
+        state_spec = self.parent.full_state_spec
+        return state_spec is not None and keys.RENDER in state_spec.keys(True, True)
+
+    # -- input checks ---------------------------------------------------------------------------
+    def _read_chunk(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        name = type(self).__name__
+        chunk = tensordict.get(self.chunk_key, None)
+        exec_len = tensordict.get(self.exec_len_key, None)
+        if chunk is None or exec_len is None:
+            missing = self.chunk_key if chunk is None else self.exec_len_key
+            raise KeyError(
+                f"{name} expected {missing!r} before env.step (a horizon strategy such as "
+                f"TDHDTransform or FixedHorizon writes it); available keys: "
+                f"{list(tensordict.keys(True, True))}."
+            )
+        batch = tuple(self.parent.batch_size)
+        action_shape = tuple(self.parent.full_action_spec[self.action_key].shape[len(batch):])
+        expected = (*batch, self.horizon, *action_shape)
+        if tuple(chunk.shape) != expected:
+            raise ValueError(
+                f"{name}: {self.chunk_key!r} must be shaped {expected} ([*B, H, A] with "
+                f"H={self.horizon}), got {tuple(chunk.shape)}."
+            )
+        if exec_len.dtype.is_floating_point or exec_len.dtype == torch.bool:
+            raise TypeError(f"{name}: {self.exec_len_key!r} must be an integer tensor, got {exec_len.dtype}.")
+        if tuple(exec_len.shape) != batch:
+            raise ValueError(
+                f"{name}: {self.exec_len_key!r} must be shaped {batch} (one length per env), got "
+                f"{tuple(exec_len.shape)}."
+            )
+        if bool(((exec_len < 1) | (exec_len > self.horizon)).any()):
+            raise ValueError(
+                f"{name}: {self.exec_len_key!r} must lie in [1, H={self.horizon}], got "
+                f"{exec_len.tolist()}."
+            )
+        executed = torch.arange(self.horizon, device=chunk.device) < exec_len.unsqueeze(-1)
+        bad = ~torch.isfinite(chunk).flatten(len(batch) + 1).all(-1) & executed
+        if bool(bad.any()):
+            where = [tuple(i) for i in bad.nonzero().tolist()]
+            raise ValueError(
+                f"{name}: non-finite action(s) among the steps to execute at (env..., step) "
+                f"{where[:8]}; nothing was sent to the env."
+            )
+        return chunk, exec_len.to(device=chunk.device, dtype=torch.int64)
+
+    # -- the step loop --------------------------------------------------------------------------
+    def _write_step(self, td, chunk, exec_len, index, mask, render):
+        td.set(self.action_key, chunk[..., index, :])
+        td.set("_step", mask)
+        if render:
+            td.set(keys.RENDER, exec_len == index + 1)
+        return td
+
+    def _record(self, next_td: TensorDictBase, index: int, mask: torch.Tensor, action) -> None:
+        st = self._state
+        shape = mask.shape
+        for key in self.parent.reward_keys:
+            reward = next_td.get(key)
+            live = mask.reshape(*shape, *([1] * (reward.ndim - mask.ndim)))
+            st["reward"][key] = st["reward"][key] + torch.where(live, reward, torch.zeros_like(reward))
+            if self.trace:
+                st["trace"]["reward"][key][..., index, :] = torch.where(live, reward, 0).reshape(*shape, -1)
+        for key in self.success_keys:
+            value = next_td.get(key).reshape(*shape, -1)
+            st["success"][key] = st["success"][key] | (value & mask.unsqueeze(-1))
+            if self.trace:
+                st["trace"]["success"][key][..., index, :] = value & mask.unsqueeze(-1)
+        st["steps"] = st["steps"] + mask.to(torch.int64)
+        if self.trace:
+            st["trace"]["action"][..., index, :] = torch.where(
+                mask.reshape(*shape, *([1] * (action.ndim - mask.ndim))), action, 0
+            ).reshape(*shape, -1)
+            st["trace"]["valid"][..., index] = mask
+
+    def _init_state(self, chunk: torch.Tensor) -> None:
+        parent = self.parent
+        batch = parent.batch_size
+        device = chunk.device
+        reward = {k: parent.full_reward_spec[k].zero().to(device) for k in parent.reward_keys}
+        success = {
+            k: torch.zeros(*batch, 1, dtype=torch.bool, device=device) for k in self.success_keys
+        }
+        state = {"reward": reward, "success": success, "steps": torch.zeros(batch, dtype=torch.int64, device=device)}
+        if self.trace:
+            H = self.horizon
+            state["trace"] = {
+                "action": torch.zeros(*batch, H, chunk[..., 0, :].reshape(*batch, -1).shape[-1], dtype=chunk.dtype, device=device),
+                "valid": torch.zeros(*batch, H, dtype=torch.bool, device=device),
+                "reward": {k: torch.zeros(*batch, H, v.reshape(*batch, -1).shape[-1], dtype=v.dtype, device=device) for k, v in reward.items()},
+                "success": {k: torch.zeros(*batch, H, 1, dtype=torch.bool, device=device) for k in self.success_keys},
+            }
+        self._state = state
+
+    def _outputs(self) -> TensorDict:
+        """What the outer step reports, as a tensordict of env batch size."""
+        st = self._state
+        batch = self.parent.batch_size
+        out = TensorDict(batch_size=batch, device=st["steps"].device)
+        for key, value in st["reward"].items():
+            out.set(key, value)
+        for key, value in st["success"].items():
+            out.set(key, value.reshape(self.parent.full_observation_spec[key].shape))
+        out.set(keys.EXEC_STEPS, st["steps"])
+        if self.trace:
+            tr = st["trace"]
+            out.set((*keys.EXEC_TRACE, "action"), tr["action"])
+            out.set((*keys.EXEC_TRACE, "valid"), tr["valid"])
+            for key, value in tr["reward"].items():
+                out.set((*keys.EXEC_TRACE, *_path(key)), value)
+            for key, value in tr["success"].items():
+                out.set((*keys.EXEC_TRACE, *_path(key)), value)
+        return out
+
+    def _done(self, td: TensorDictBase) -> torch.Tensor:
+        batch = self.parent.batch_size
+        done = torch.zeros(batch, dtype=torch.bool, device=td.device)
+        for key in self.parent.done_keys:
+            value = td.get(key, None)
+            if value is not None:
+                done = done | value.reshape(*batch, -1).any(-1)
+        return done
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        parent = self.parent
+        if not parent.batch_locked:
+            raise RuntimeError(
+                f"{type(self).__name__} needs a batch-locked env below it (every EnvBase, SerialEnv "
+                f"and ParallelEnv is); got {type(parent.base_env).__name__} with batch_locked=False."
+            )
+        chunk, exec_len = self._read_chunk(tensordict)
+        self._init_state(chunk)
+        render = self._honours_render()
+        # Envs already done when the chunk arrives execute nothing.
+        active = ~self._done(tensordict)
+        steps = int(exec_len.max())
+        td = tensordict
+        for index in range(steps - 1):
+            mask = active & (index < exec_len)
+            if not bool(mask.any()):
+                break
+            td = self._write_step(td, chunk, exec_len, index, mask, render)
+            td = parent.step(td)
+            self._record(td.get("next"), index, mask, chunk[..., index, :])
+            td = parent.step_mdp(td)
+            active = active & ~(mask & self._done(td))
+        index = steps - 1
+        mask = active & (index < exec_len)
+        td = self._write_step(td, chunk, exec_len, index, mask, render)
+        self._final = (index, mask, chunk[..., index, :])
+        if not bool(mask.any()):
+            # TransformedEnv skips the outer step (and this transform's _step) and copies the
+            # root entries into "next": put what this chunk reports there.
+            td.update(self._outputs())
+        return td
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        index, mask, action = self._final
+        next_tensordict.pop(keys.RENDER, None)
+        self._record(next_tensordict, index, mask, action)
+        next_tensordict.update(self._outputs())
+        self._state = self._final = None
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        tensordict_reset.pop(keys.RENDER, None)
+        # No chunk has run yet: report zeros, so reset and step outputs share their keys.
+        empty = Composite(shape=tensordict_reset.batch_size, device=tensordict_reset.device)
+        return tensordict_reset.update(self.transform_observation_spec(empty).zero())
+
+    # -- specs ------------------------------------------------------------------------------------
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        action_spec = input_spec["full_action_spec"]
+        if self.action_key not in action_spec.keys(True, True):
+            raise KeyError(f"{type(self).__name__}: the env has no action {self.action_key!r}.")
+        leaf = action_spec[self.action_key]
+        ndim = input_spec.ndim
+        chunk_spec = leaf.clone().unsqueeze(ndim)
+        shape = list(chunk_spec.shape)
+        shape[ndim] = self.horizon
+        del action_spec[self.action_key]
+        action_spec[self.chunk_key] = chunk_spec.expand(shape)
+        action_spec[self.exec_len_key] = Bounded(
+            1, self.horizon, shape=input_spec.shape, dtype=torch.int64, device=leaf.device
+        )
+        input_spec["full_action_spec"] = action_spec
+        # The render flag is this transform's business: the env on top does not expose it.
+        state_spec = input_spec["full_state_spec"]
+        if state_spec is not None and keys.RENDER in state_spec.keys(True, True):
+            del state_spec[keys.RENDER]
+            input_spec["full_state_spec"] = state_spec
+        return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        batch = observation_spec.shape
+        device = observation_spec.device
+        observation_spec[keys.EXEC_STEPS] = Bounded(0, self.horizon, shape=batch, dtype=torch.int64, device=device)
+        if self.trace:
+            parent = self.parent
+            H = self.horizon
+            action = parent.full_action_spec[self.action_key]
+            adim = action.shape[len(batch):].numel()
+            observation_spec[(*keys.EXEC_TRACE, "action")] = Unbounded(shape=(*batch, H, adim), dtype=action.dtype, device=device)
+            observation_spec[(*keys.EXEC_TRACE, "valid")] = Categorical(2, shape=(*batch, H), dtype=torch.bool, device=device)
+            for key in parent.reward_keys:
+                spec = parent.full_reward_spec[key]
+                rdim = spec.shape[len(batch):].numel()
+                observation_spec[(*keys.EXEC_TRACE, *_path(key))] = Unbounded(shape=(*batch, H, rdim), dtype=spec.dtype, device=device)
+            for key in self.success_keys:
+                observation_spec[(*keys.EXEC_TRACE, *_path(key))] = Categorical(2, shape=(*batch, H, 1), dtype=torch.bool, device=device)
+        return observation_spec
+
+
+def _path(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
