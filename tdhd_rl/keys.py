@@ -104,8 +104,9 @@ SUCCESS = "success"  #: ("success", <stage>) bool [*B, 1]: the stage's predicate
 SAFETY = "safety"  #: ("safety", <flag>) bool: a command was clamped by the safety layer
 
 # -- chunk execution -------------------------------------------------------------------------
-#: bool [*B] state entry: an env that declares it in its state spec renders its cameras only
-#: where it is True (or on done); the chunk executor sets it on each env's last executed step.
+#: bool [*B]: an env that declares it in its state spec (and echoes it, always True, in its
+#: observation spec, so batched envs carry it) renders its cameras only where it is True or the
+#: episode ends; the chunk executor sets it True on each env's last requested step only.
 RENDER = "render_observation"
 EXEC = "exec"  #: root of what the execution layer reports on every outer (chunk) step
 EXEC_STEPS = (EXEC, "steps")  #: int64 [*B]: base-env steps actually executed this chunk

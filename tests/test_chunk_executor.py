@@ -324,3 +324,20 @@ class TestBadInput:
     def test_strategy_without_executor(self):
         with pytest.raises(KeyError, match="ChunkExecutor"):
             TransformedEnv(mock(), TDHDTransform(**GATE)).full_action_spec
+
+
+def test_render_counts_inside_serial_env():
+    raw = batched(SerialEnv, n=2)
+    td = raw.reset()
+    for _ in range(3):  # without the executor every step renders
+        td["action"] = torch.zeros(2, 14)
+        td = raw.step_mdp(raw.step(td))
+    assert [e.render_count.item() for e in raw._envs] == [4, 4]
+    raw.close()
+    env = executor_env(batched(SerialEnv, n=2))
+    td = env.reset()
+    td[keys.CHUNK], td[keys.EXEC_LEN] = random_chunk([2], scale=0.05), torch.tensor([4, 9])
+    env.step(td)
+    assert [e.render_count.item() for e in env.base_env._envs] == [2, 2]
+    assert [e._steps.item() for e in env.base_env._envs] == [4, 9]
+    env.close()

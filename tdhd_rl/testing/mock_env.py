@@ -135,6 +135,9 @@ class MockDualArmEnv(EnvBase):
             },
             shape=batch,
         )
+        # The render flag is an input (state) the env also echoes as an observation (always
+        # True), so batched envs carry it and a plain rollout renders every step.
+        self.observation_spec[keys.RENDER] = Categorical(2, shape=batch, dtype=torch.bool, device=dev)
         self.state_spec = Composite(
             {keys.RENDER: Categorical(2, shape=batch, dtype=torch.bool, device=dev)}, shape=batch
         )

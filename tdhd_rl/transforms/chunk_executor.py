@@ -296,6 +296,8 @@ class ChunkExecutor(Transform):
         return input_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if keys.RENDER in observation_spec.keys(True, True):
+            del observation_spec[keys.RENDER]
         batch = observation_spec.shape
         device = observation_spec.device
         observation_spec[keys.EXEC_STEPS] = Bounded(0, self.horizon, shape=batch, dtype=torch.int64, device=device)

@@ -1,0 +1,46 @@
+"""Hydra configs compose and the demo runs, as `make demo` runs it."""
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from tdhd_rl.demo import run
+from tdhd_rl.transforms import FixedHorizon, TDHDTransform
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def demo_cfg(*overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="demo", overrides=list(overrides))
+
+
+@pytest.mark.parametrize("option, cls", [("tdhd", TDHDTransform), ("fixed", FixedHorizon)])
+def test_every_strategy_config_instantiates(option, cls):
+    strategy = instantiate(demo_cfg(f"strategy={option}").strategy)
+    assert isinstance(strategy, cls)
+
+
+def test_strategy_configs_cover_the_group():
+    options = {p.stem for p in (Path(CONF) / "strategy").glob("*.yaml")}
+    assert options == {"tdhd", "fixed"}
+
+
+def test_demo_tdhd_lengths_vary(capsys):
+    summary = run(demo_cfg("num_chunks=4", "num_envs=3"))
+    out = capsys.readouterr().out
+    assert "exec_len per env" in out
+    assert summary["chunks"] == 12
+    assert summary["distinct_exec_len"] > 1
+    assert 5 <= summary["mean_exec_len"] <= 25
+
+
+def test_demo_fixed_horizon(capsys):
+    summary = run(demo_cfg("strategy=fixed", "strategy.s=10", "num_chunks=3", "num_envs=2"))
+    assert summary["distinct_exec_len"] == 1 and summary["mean_exec_len"] == 10
+
+
+def test_bad_strategy_value_is_reported():
+    with pytest.raises(Exception, match=r"s_min \(30\) must not exceed s_max \(25\)"):
+        instantiate(demo_cfg("strategy.s_min=30").strategy)
