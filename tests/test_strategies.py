@@ -89,7 +89,7 @@ class TestTDHDTransform:
             (dict(theta_abs=-1.0), ValueError, "theta_abs .*-1.0"),
             (dict(r_thresh=-0.5), ValueError, "r_thresh .*-0.5"),
             (dict(xi=0.0), ValueError, "xi .*0.0"),
-            (dict(num_samples=1), ValueError, "num_samples >= 2, got 1"),
+            (dict(num_samples=1), ValueError, "num_samples must be >= 2, got 1"),
             (dict(s_max=2.5), TypeError, "s_max must be an integer, got 2.5"),
         ],
     )

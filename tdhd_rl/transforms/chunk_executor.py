@@ -8,6 +8,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_int
 
 __all__ = ["ChunkExecutor"]
 
@@ -75,10 +76,7 @@ class ChunkExecutor(Transform):
         chunk_key: NestedKey = keys.CHUNK,
         exec_len_key: NestedKey = keys.EXEC_LEN,
     ):
-        if isinstance(horizon, bool) or not isinstance(horizon, int):
-            raise TypeError(f"horizon must be an integer, got {horizon!r}.")
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}.")
+        horizon = check_int("horizon", horizon, minimum=1)
         super().__init__()
         self.horizon = horizon
         self.trace = bool(trace)

@@ -5,6 +5,7 @@ import torch
 from tensordict.utils import NestedKey
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_int
 from tdhd_rl.transforms.strategy import HorizonStrategy
 
 __all__ = ["FixedHorizon"]
@@ -42,10 +43,7 @@ class FixedHorizon(HorizonStrategy):
         exec_len_key: NestedKey = keys.EXEC_LEN,
         divergence_key: NestedKey = keys.DIVERGENCE,
     ):
-        if isinstance(s, bool) or not isinstance(s, int):
-            raise TypeError(f"s must be an integer, got {s!r}.")
-        if s < 1:
-            raise ValueError(f"s must be >= 1, got {s}.")
+        s = check_int("s", s, minimum=1)
         super().__init__(
             num_samples=num_samples,
             samples_key=samples_key,

@@ -16,9 +16,11 @@ step 0 included (then ``s_hat = 0`` and ``s* = s_min``).
 from __future__ import annotations
 
 import math
-from numbers import Integral, Real
+from numbers import Real
 
 import torch
+
+from tdhd_rl._validation import check_int
 
 __all__ = [
     "calibrate_thresholds",
@@ -72,12 +74,6 @@ def _check_threshold(name: str, value) -> float:
     return value
 
 
-def _check_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an integer, got {value!r}.")
-    return int(value)
-
-
 def validate_rule_parameters(
     *, theta_abs, r_thresh, s_min, s_max, xi
 ) -> tuple[float, float, int, int, float]:
@@ -90,8 +86,8 @@ def validate_rule_parameters(
     xi = _check_threshold("xi", xi)
     if not 0.0 < xi < math.inf:
         raise ValueError(f"xi must be a small positive finite constant, got {xi!r}.")
-    s_min = _check_int("s_min", s_min)
-    s_max = _check_int("s_max", s_max)
+    s_min = check_int("s_min", s_min)
+    s_max = check_int("s_max", s_max)
     if s_min < 1:
         raise ValueError(f"s_min must be >= 1 (at least one action per chunk), got {s_min}.")
     if s_min > s_max:

@@ -26,6 +26,7 @@ from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_int
 from tdhd_rl.transforms.horizon_rule import trajectory_divergence
 
 __all__ = ["HorizonStrategy", "samples_divergence"]
@@ -64,12 +65,7 @@ class HorizonStrategy(Transform):
         exec_len_key: NestedKey = keys.EXEC_LEN,
         divergence_key: NestedKey = keys.DIVERGENCE,
     ):
-        if isinstance(num_samples, bool) or not isinstance(num_samples, int):
-            raise TypeError(f"num_samples must be an integer, got {num_samples!r}.")
-        if num_samples < self.min_samples:
-            raise ValueError(
-                f"{type(self).__name__} needs num_samples >= {self.min_samples}, got {num_samples}."
-            )
+        num_samples = check_int(f"{type(self).__name__} num_samples", num_samples, minimum=self.min_samples)
         # The keys live in attributes of their own: Transform's in/out key lists assume a
         # one-to-one mapping, this transform maps one entry to three.
         super().__init__()
