@@ -1,1 +1,32 @@
-"""Simulated and hardware environments (the dual-arm surgical scene and its task suites)."""
+"""Simulated dual-arm surgical environments (PyBullet) and their scripted experts.
+
+>>> from tdhd_rl.envs import make_env, make_expert
+>>> env = make_env("needle_reach", privileged=True, seed=0)   # doctest: +SKIP
+>>> rollout = env.rollout(150, make_expert(env))              # doctest: +SKIP
+"""
+from __future__ import annotations
+
+from tdhd_rl.envs.experts import expert_action, make_expert
+from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT, Disturbances, Randomization, SurgicalEnv
+from tdhd_rl.envs.tasks import TASKS
+
+__all__ = [
+    "ACTION_LAYOUT",
+    "Disturbances",
+    "Randomization",
+    "STATE_LAYOUT",
+    "SurgicalEnv",
+    "TASKS",
+    "expert_action",
+    "make_env",
+    "make_expert",
+]
+
+
+def make_env(name: str, **overrides) -> SurgicalEnv:
+    """Build the task env ``name`` (a key of ``TASKS``) with keyword overrides of
+    :class:`SurgicalEnv` (``image_size``, ``privileged``, ``randomization``, ``disturbances``,
+    ``max_steps``, ``seed``)."""
+    if name not in TASKS:
+        raise ValueError(f"unknown env {name!r}; choose one of {sorted(TASKS)}.")
+    return SurgicalEnv(task=name, **overrides)

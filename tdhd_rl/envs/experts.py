@@ -1,0 +1,151 @@
+"""Scripted experts on privileged state: smooth waypoint motion at the control rate.
+
+One function, :func:`expert_action`, computes the 14-D action of the current stage from the
+privileged state (numpy, true units). It is stateless, so it recovers from any state (a missed
+grasp reopens and retries). The env uses it during reset to produce the state a subtask starts
+from; :func:`make_expert` wraps it as a TensorDict policy that ``env.rollout`` accepts.
+Per-episode style parameters (speed, hover height, grasp offset along the needle, handover
+height, which side the right arm grasps) are drawn by the env with its seeded generator, so
+demonstrations are multimodal where teleoperated ones are, and reproducible.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from tdhd_rl import keys
+from tdhd_rl.envs.geometry import quat_rotate, tool_rotvec
+from tdhd_rl.envs.scene import tool_orientation
+
+__all__ = ["JAW_CLOSED", "JAW_OPEN", "STYLE", "expert_action", "make_expert"]
+
+JAW_OPEN = 0.55
+JAW_CLOSED = 0.0
+#: style vector layout: speed factor, hover height [m], handover height [m], right grasp side
+STYLE = ("speed", "hover", "handover", "right_side")
+#: TCP height above the wire centre when grasping [m]: the jaw tips stay clear of the pad
+GRASP_HEIGHT = 0.0035
+_DT = 1.0 / 30.0
+_MAX_SPEED = 0.07
+
+
+def _jaw_quat(side: str, point: np.ndarray, tangent: np.ndarray, current_quat: np.ndarray) -> np.ndarray:
+    """Nominal tool axis of the arm, jaw closing axis across the wire."""
+    across = np.cross(tangent, [0.0, 0.0, 1.0])
+    # the instrument is symmetric under a half turn about its axis: take the closer one
+    if np.dot(across, quat_rotate(current_quat, [1.0, 0.0, 0.0])) < 0:
+        across = -across
+    return tool_orientation(side, float(point[0]), across)
+
+
+def _toward(current: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
+    delta = goal - current
+    dist = float(np.linalg.norm(delta))
+    # slow down over the last centimetre for a smooth, precise arrival
+    step = min(dist, max(speed * min(1.0, dist / 0.01), 0.004) * _DT)
+    return current if dist < 1e-9 else current + delta * (step / dist)
+
+
+def _approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, close: bool):
+    """Hover above ``point``, descend with open jaws, close when there (if ``close``)."""
+    tcp, quat, jaw = priv[f"tcp_{side}_pos"], priv[f"tcp_{side}_quat"], priv[f"jaw_{side}"]
+    # motion is planned from the current setpoint (as a robot reports it), not the measured
+    # pose: stepping from the measurement would integrate the tracking error
+    setpoint = priv[f"target_{side}_pos"]
+    speed = _MAX_SPEED * float(priv["style"][0])
+    hover_z = point[2] + float(priv["style"][1])
+    grasp = point + np.array([0.0, 0.0, GRASP_HEIGHT])
+    goal_quat = _jaw_quat(side, point, tangent, quat)
+    xy_err = float(np.linalg.norm(tcp[:2] - grasp[:2]))
+    if float(jaw.mean()) < 0.05:  # closed on nothing: open and start over
+        return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, JAW_OPEN
+    if xy_err < 0.0008 and tcp[2] < grasp[2] + 0.001:
+        return grasp, goal_quat, (JAW_CLOSED if close else JAW_OPEN)
+    if xy_err < 0.0015:
+        return _toward(setpoint, grasp, speed * 0.5), goal_quat, JAW_OPEN
+    if tcp[2] < hover_z - 0.004 and xy_err > 0.003:  # too low and off target: up first
+        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, JAW_OPEN
+    return _toward(setpoint, np.array([grasp[0], grasp[1], hover_z]), speed), goal_quat, JAW_OPEN
+
+
+def _hold(priv: dict, side: str, pos=None, jaw=None):
+    return (
+        priv[f"target_{side}_pos"] if pos is None else pos,
+        priv[f"tcp_{side}_quat"],
+        float(priv[f"jaw_{side}"].mean()) if jaw is None else jaw,
+    )
+
+
+def expert_action(priv: dict, stage: str) -> np.ndarray:
+    """14-D action for ``stage`` ("reach", "pick" or "regrasp") from the privileged state."""
+    speed = _MAX_SPEED * float(priv["style"][0])
+    grasped_left, grasped_right = bool(priv["grasped"][0]), bool(priv["grasped"][1])
+    surface = float(priv["surface_z"][0])
+    right = _hold(priv, "right", jaw=JAW_OPEN)
+    if stage in ("reach", "pick"):
+        if grasped_left and stage == "pick":
+            tcp = priv["target_left_pos"]
+            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], surface + 0.04]), speed), JAW_CLOSED)
+        else:
+            left = _approach(priv, "left", priv["left_grasp_point"], priv["left_grasp_tangent"], close=stage == "pick")
+    elif stage == "regrasp":
+        tcp_l = priv["target_left_pos"]
+        handover = np.array([0.0, 0.0, surface + float(priv["style"][2])])
+        if grasped_left and not grasped_right:
+            left = _hold(priv, "left", _toward(tcp_l, handover, speed * 0.5), JAW_CLOSED)
+            held_still = np.linalg.norm(tcp_l - handover) < 0.004
+            right = (
+                _approach(priv, "right", priv["right_grasp_point"], priv["right_grasp_tangent"], close=True)
+                if held_still
+                else _hold(priv, "right", jaw=JAW_OPEN)
+            )
+        elif grasped_right:
+            left = _hold(priv, "left", jaw=JAW_OPEN)  # release, stay put
+            right = _hold(priv, "right", jaw=JAW_CLOSED)
+        else:  # dropped: nothing scripted recovers a needle lying loose; open and wait
+            left, right = _hold(priv, "left", jaw=JAW_OPEN), _hold(priv, "right", jaw=JAW_OPEN)
+    else:
+        raise KeyError(f"no expert for stage {stage!r}")
+    out = []
+    for pos, quat, jaw in (left, right):
+        out.extend([*pos, *tool_rotvec(quat), jaw])
+    return np.array(out, dtype=np.float32)
+
+
+#: every stage an expert knows, by the global id the env reports at ("privileged", "stage_id")
+STAGES = ("reach", "pick", "regrasp")
+
+
+class ScriptedExpert(TensorDictModuleBase):
+    """TensorDict policy over :func:`expert_action`; reads the ``("privileged", ...)`` entries."""
+
+    def __init__(self, privileged_keys: list[str]):
+        super().__init__()
+        self.names = [n for n in privileged_keys if n != "stage_id"]
+        self.in_keys = [(keys.PRIVILEGED, n) for n in privileged_keys]
+        self.out_keys = [keys.ACTION]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        flat = tensordict.reshape(-1) if batch else tensordict.unsqueeze(0)
+        priv_all = flat.get(keys.PRIVILEGED).cpu()
+        actions = []
+        for i in range(flat.shape[0]):
+            priv = {n: priv_all[i].get(n).numpy() for n in self.names}
+            actions.append(expert_action(priv, STAGES[int(priv_all[i].get("stage_id"))]))
+        action = torch.as_tensor(np.stack(actions)).reshape(*batch, 14)
+        tensordict.set(keys.ACTION, action.to(tensordict.device) if tensordict.device else action)
+        return tensordict
+
+
+def make_expert(env) -> ScriptedExpert:
+    """The scripted expert for ``env``: a task env built with ``privileged=True``, alone or
+    batched (``SerialEnv``, ``ParallelEnv``). ``env.rollout(n, make_expert(env))`` runs it."""
+    spec = env.full_observation_spec
+    if keys.PRIVILEGED not in spec.keys():
+        raise ValueError(
+            "make_expert needs the privileged state: build the env with make_env(name, privileged=True)."
+        )
+    return ScriptedExpert(list(spec[keys.PRIVILEGED].keys()))

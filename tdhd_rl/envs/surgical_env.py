@@ -1,0 +1,367 @@
+"""The PyBullet dual-arm surgical task env (TorchRL ``EnvBase``)."""
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from tdhd_rl import keys
+from tdhd_rl.envs.experts import STAGES, expert_action
+from tdhd_rl.envs.geometry import tool_quat, tool_rotvec
+from tdhd_rl.envs.language import INSTRUCTIONS, TOKENIZER
+from tdhd_rl.envs.scene import ARMS, JAW_LIMIT, SceneConfig, SurgicalScene
+from tdhd_rl.envs.tasks import TASKS, TaskSpec
+from tdhd_rl.envs.tasks.needle import needle_frame, stage_success
+
+__all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "STATE_LAYOUT", "SurgicalEnv"]
+
+#: 14-D action, per arm (left first): target TCP position in the world frame [m] (3), target
+#: TCP orientation as a rotation vector relative to the tool-down frame [rad] (3), jaw opening
+#: per jaw [rad] (1, 0 = closed, 0.7 = fully open).
+ACTION_LAYOUT = (
+    ("left_pos", 3), ("left_rot", 3), ("left_jaw", 1),
+    ("right_pos", 3), ("right_rot", 3), ("right_jaw", 1),
+)
+#: ("observation", "state") concatenates: joint positions [rad] (6 left, 6 right); TCP poses
+#: (per arm position [m] and rotation vector relative to tool-down [rad]); the four instrument
+#: motor readings (jaw1, jaw2 angle [rad], left then right).
+STATE_LAYOUT = ((keys.JOINT_POS, 12), (keys.TCP_POSE, 12), (keys.INSTRUMENT, 4))
+INSTRUCTION_TOKENS = (keys.OBSERVATION, "instruction_tokens")
+SAFETY_FLAGS = ("workspace", "velocity", "jaw")
+
+
+@dataclass
+class Randomization:
+    """Per-episode randomization of the initial scene (true units)."""
+
+    needle_xy: float = 0.03  #: half-range of the needle midpoint position around the centre [m]
+    needle_yaw: float = math.pi  #: half-range of the needle tangent's yaw [rad]
+    phantom_xy: float = 0.01  #: half-range of the phantom pad placement [m]
+
+
+@dataclass
+class Disturbances:
+    """Disturbances during an episode; all off by default (unit tests), on in eval configs."""
+
+    needle_slip: float = 0.0  #: per-step probability of a slip of the held needle
+    slip_angle: float = 0.3  #: std of one slip's rotation about the jaw axis [rad]
+    phantom_shift: float = 0.0  #: std of one mid-episode shift of the phantom (and loose needle) [m]
+    actuation_noise: float = 0.0  #: std of the TCP target position noise [m]
+    camera_jitter: float = 0.0  #: std of the exterior camera eye position noise [m]
+    latency: int = 0  #: control latency in steps (actions apply this many steps late)
+
+
+class SurgicalEnv(EnvBase):
+    """A dual-arm surgical task at 30 Hz: one of ``tdhd_rl.envs.tasks.TASKS``.
+
+    Observations follow torchrl's canonical VLA layout (see ``docs/envs.md``): three camera views
+    (exterior RGB-D, left- and right-wrist RGB) as uint8 ``3 x H x W``, the proprioception
+    (:data:`STATE_LAYOUT`), the stage index, the stage instruction (text and token ids), the
+    success of every stage at ``("success", <stage>)`` and the safety layer's clamp flags at
+    ``("safety", <flag>)``. With ``privileged=True`` the simulator state the experts and success
+    checks use is exposed at ``("privileged", ...)``.
+
+    The env honours the chunk executor's ``"render_observation"`` flag: it renders the cameras
+    only where the flag is True or the episode ends; other steps return the last frames.
+
+    Keyword Args:
+        task (str): a key of ``TASKS``: ``needle_reach``, ``needle_pick``, ``needle_regrasp``,
+            ``needle``.
+        image_size (tuple): (height, width) of every camera. Defaults to (64, 64).
+        privileged (bool): expose ``("privileged", ...)``. Defaults to False.
+        randomization (Randomization | dict): initial-state randomization.
+        disturbances (Disturbances | dict): disturbances (default: none).
+        max_steps (int, optional): time limit; defaults to the task's.
+        seed (int, optional): seed of the env's ``numpy.random.Generator``.
+    """
+
+    def __init__(
+        self,
+        *,
+        task: str = "needle_reach",
+        image_size: tuple[int, int] = (64, 64),
+        privileged: bool = False,
+        randomization: Randomization | dict | None = None,
+        disturbances: Disturbances | dict | None = None,
+        max_steps: int | None = None,
+        seed: int | None = None,
+        device=None,
+    ):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)}.")
+        if len(image_size) != 2 or min(image_size) < 8:
+            raise ValueError(f"image_size must be (height, width) >= 8, got {tuple(image_size)!r}.")
+        self.spec_task: TaskSpec = TASKS[task]
+        self.max_steps = int(max_steps or self.spec_task.max_steps)
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+        self.randomization = _dataclass(Randomization, randomization)
+        self.disturbances = _dataclass(Disturbances, disturbances)
+        if self.disturbances.latency < 0:
+            raise ValueError(f"latency must be >= 0 steps, got {self.disturbances.latency}.")
+        super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
+        self.privileged = bool(privileged)
+        self.scene = SurgicalScene(SceneConfig(image_size=tuple(int(v) for v in image_size)))
+        self.scene.camera_jitter = self.disturbances.camera_jitter
+        self.stages = self.spec_task.stages
+        self.instructions = [INSTRUCTIONS[self.spec_task.suite][s] for s in self.stages]
+        self._rng = np.random.default_rng()
+        self._make_specs()
+        self._frames: dict | None = None
+        self.render_count = 0
+        self._set_seed(seed)
+
+    # -- specs ----------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        h, w = self.scene.cfg.image_size
+        flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool)  # noqa: E731
+        obs = Composite(
+            image=Composite({cam: Unbounded((3, h, w), dtype=torch.uint8) for cam in keys.CAMERAS}),
+            depth=Composite({keys.EXTERIOR: Unbounded((1, h, w), dtype=torch.float32)}),
+            state=Unbounded((sum(n for _, n in STATE_LAYOUT),)),
+            stage=Bounded(0, len(self.stages) - 1, shape=(), dtype=torch.int64),
+            instruction_tokens=Bounded(0, TOKENIZER.vocab_size - 1, shape=(TOKENIZER.length,), dtype=torch.int64),
+        )
+        for key, n in STATE_LAYOUT:
+            obs[key[1:]] = Unbounded((n,))
+        spec = Composite(
+            {
+                keys.OBSERVATION: obs,
+                keys.INSTRUCTION: NonTensor(shape=(), example_data=self.instructions[0]),
+                keys.SUCCESS: Composite({s: flag() for s in self.stages}),
+                keys.SAFETY: Composite({f: flag() for f in SAFETY_FLAGS}),
+                keys.RENDER: Categorical(2, shape=(), dtype=torch.bool),
+            }
+        )
+        if self.privileged:
+            spec[keys.PRIVILEGED] = Composite({k: Unbounded(v.shape) for k, v in self._privileged().items()})
+        self.observation_spec = spec
+        self.state_spec = Composite({keys.RENDER: Categorical(2, shape=(), dtype=torch.bool)})
+        cfg = self.scene.cfg
+        low, high = [], []
+        for _ in ARMS:
+            low += [*cfg.workspace_low, -math.pi, -math.pi, -math.pi, 0.0]
+            high += [*cfg.workspace_high, math.pi, math.pi, math.pi, JAW_LIMIT]
+        self.action_spec = Bounded(torch.tensor(low), torch.tensor(high), shape=(14,))
+        self.reward_spec = Unbounded((1,))
+        self.done_spec = Composite({k: flag() for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)})
+
+    # -- privileged state -----------------------------------------------------------------------
+    def _privileged(self) -> dict[str, np.ndarray]:
+        scene = self.scene
+        frame = needle_frame(scene) if self._reference is not None else None
+        out = {}
+        for side in ARMS:
+            pos, quat = scene.tcp_pose(side)
+            out[f"tcp_{side}_pos"], out[f"tcp_{side}_quat"] = pos, quat
+            out[f"jaw_{side}"] = scene.jaw_angles(side)
+            out[f"target_{side}_pos"] = scene.targets[side]["pos"]
+        for side, t in (("left", self._style_t[0]), ("right", self._style_t[1])):
+            point, tangent = scene.needle_point(t)
+            out[f"{side}_grasp_point"], out[f"{side}_grasp_tangent"] = point, tangent
+        out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
+        out["style"] = self._style.astype(np.float32)
+        out["surface_z"] = np.array([scene.cfg.surface_z])
+        out["needle_pos"], out["needle_quat"] = scene.needle_pose()
+        out["midpoint"] = scene.needle_point(0.0)[0] if frame is None else frame["midpoint"]
+        out["stage_id"] = np.array(STAGES.index(self._current_stage()), dtype=np.int64)
+        return out
+
+    def _current_stage(self) -> str:
+        return self.stages[min(self._stage, len(self.stages) - 1)]
+
+    # -- observation ---------------------------------------------------------------------------
+    def _render_frames(self) -> None:
+        frames = {}
+        for cam in keys.CAMERAS:
+            rgb, depth = self.scene.render(cam, depth=cam == keys.EXTERIOR)
+            frames[cam] = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+            if depth is not None:
+                frames["depth"] = torch.from_numpy(depth).unsqueeze(0)
+        self._frames = frames
+        self.render_count += 1
+
+    def _observation(self, success: dict, safety: dict) -> TensorDict:
+        scene = self.scene
+        joint = np.concatenate([scene.arm_joints(s) for s in ARMS])
+        tcp = np.concatenate([np.concatenate([p, tool_rotvec(q)]) for p, q in (scene.tcp_pose(s) for s in ARMS)])
+        instrument = np.concatenate([scene.jaw_angles(s) for s in ARMS])
+        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+        text = self.instructions[min(self._stage, len(self.stages) - 1)]
+        obs = {
+            "image": {cam: self._frames[cam] for cam in keys.CAMERAS},
+            "depth": {keys.EXTERIOR: self._frames["depth"]},
+            "state": f32(np.concatenate([joint, tcp, instrument])),
+            "joint_pos": f32(joint),
+            "tcp_pose": f32(tcp),
+            "instrument": f32(instrument),
+            "stage": torch.tensor(min(self._stage, len(self.stages) - 1), dtype=torch.int64),
+            "instruction_tokens": torch.from_numpy(TOKENIZER.encode(text)),
+        }
+        out = {
+            keys.OBSERVATION: obs,
+            keys.INSTRUCTION: text,
+            keys.SUCCESS: {s: torch.tensor([bool(v)]) for s, v in success.items()},
+            keys.SAFETY: {f: torch.tensor([bool(safety.get(f, False))]) for f in SAFETY_FLAGS},
+            keys.RENDER: torch.tensor(True),
+        }
+        if self.privileged:
+            out[keys.PRIVILEGED] = {k: f32(v) for k, v in self._privileged().items()}
+        return TensorDict(out, batch_size=[], device=self.device)
+
+    # -- episode ---------------------------------------------------------------------------------
+    def _sample_episode(self) -> None:
+        rng, r = self._rng, self.randomization
+        self._style = np.array([
+            rng.uniform(0.6, 1.0),  # speed factor
+            rng.uniform(0.012, 0.03),  # hover height [m]
+            rng.uniform(0.04, 0.06),  # handover height [m]
+            rng.choice([-1.0, 1.0]),  # side of the arc the right arm grasps
+        ])
+        # grasp points along the arc: left near the midpoint (within the reach tolerance), right
+        # on one side, far enough from the left jaws
+        self._style_t = (rng.uniform(-0.1, 0.1), float(self._style[3]) * rng.uniform(0.9, 1.2))
+        phantom_xy = rng.uniform(-r.phantom_xy, r.phantom_xy, 2)
+        self.scene.reset(
+            needle_xy=phantom_xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
+            needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)),
+            phantom_xy=phantom_xy,
+        )
+        d = self.disturbances
+        self._shift_step = int(rng.integers(10, max(11, self.max_steps // 2))) if d.phantom_shift else -1
+        self._queue = collections.deque()
+        self._stage = 0
+        self._steps = 0
+        self._reference = None
+        for _ in range(10):  # let the needle settle on the pad
+            self.scene.step_physics()
+        self._reference = needle_frame(self.scene)
+
+    def _run_setup(self) -> bool:
+        """Produce the state the predecessor stages leave, with the expert, without rendering."""
+        for stage in self.spec_task.setup_stages:
+            for _ in range(TASKS[f"{self.spec_task.suite}_{stage}"].max_steps):
+                self._stage_override = stage
+                priv = self._privileged()
+                priv["stage_id"] = np.array(STAGES.index(stage))
+                self._apply(expert_action(priv, stage))
+                if stage_success(stage, self.scene, self._reference):
+                    break
+            else:
+                return False
+        self._stage_override = None
+        return True
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        for _ in range(10):
+            self._sample_episode()
+            if self._run_setup():
+                break
+        else:
+            raise RuntimeError(
+                f"{self.spec_task.name}: the expert could not produce the start state "
+                f"(stages {self.spec_task.setup_stages}) in 10 tries."
+            )
+        self._render_frames()
+        success = {s: False for s in self.stages}
+        out = self._observation(success, {})
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _apply(self, action: np.ndarray) -> dict:
+        """Safety-filter and apply one 14-D action, step the physics; return the clamp flags."""
+        d, scene = self.disturbances, self.scene
+        if d.latency:
+            self._queue.append(action)
+            if len(self._queue) <= d.latency:
+                action = np.concatenate([np.concatenate([scene.targets[s]["pos"], tool_rotvec(scene.targets[s]["quat"]), [scene.targets[s]["jaw"]]]) for s in ARMS])
+            else:
+                action = self._queue.popleft()
+        flags = {f: False for f in SAFETY_FLAGS}
+        for i, side in enumerate(ARMS):
+            a = action[7 * i: 7 * i + 7]
+            target, clamped = scene.safety_filter(side, a[0:3], a[3:6], a[6])
+            if d.actuation_noise:
+                target["pos"] = target["pos"] + self._rng.normal(0.0, d.actuation_noise, 3)
+            scene.set_target(side, target)
+            for k, v in clamped.items():
+                flags[k] |= v
+            if d.needle_slip and scene.grasped(side) and self._rng.random() < d.needle_slip:
+                scene.grasps[side]["slip"] = float(self._rng.normal(0.0, d.slip_angle))
+        if self._steps == self._shift_step:
+            self._shift_phantom()
+        scene.step_physics()
+        return flags
+
+    def _shift_phantom(self) -> None:
+        scene, S = self.scene, 1.0
+        shift = self._rng.normal(0.0, self.disturbances.phantom_shift, 2)
+        pos, quat = scene.client.getBasePositionAndOrientation(scene.phantom)
+        from tdhd_rl.envs.scene import SIM_SCALE
+        scene.client.resetBasePositionAndOrientation(scene.phantom, [pos[0] + SIM_SCALE * shift[0], pos[1] + SIM_SCALE * shift[1], pos[2]], quat)
+        if not any(scene.grasped(s) for s in ARMS):
+            npos, nquat = scene.client.getBasePositionAndOrientation(scene.needle)
+            scene.client.resetBasePositionAndOrientation(scene.needle, [npos[0] + SIM_SCALE * shift[0], npos[1] + SIM_SCALE * shift[1], npos[2]], nquat)
+        del S
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION)
+        if not isinstance(action, torch.Tensor) or tuple(action.shape) != (14,):
+            raise ValueError(
+                f"{self.spec_task.name}: the action must be a tensor of shape (14,), got "
+                f"{tuple(getattr(action, 'shape', ())) or type(action).__name__}."
+            )
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError(
+                f"{self.spec_task.name}: non-finite action {action.tolist()}; the simulation was not touched."
+            )
+        flags = self._apply(action.detach().cpu().double().numpy())
+        self._steps += 1
+        success = {}
+        for i, stage in enumerate(self.stages):
+            ok = i <= self._stage and stage_success(stage, self.scene, self._reference)
+            success[stage] = ok
+        if success[self._current_stage()] and self._stage < len(self.stages) - 1:
+            self._stage += 1
+        terminated = bool(success[self.stages[-1]])
+        truncated = not terminated and self._steps >= self.max_steps
+        render = tensordict.get(keys.RENDER, None)
+        if render is None or bool(render) or terminated or truncated:
+            self._render_frames()
+        out = self._observation(success, flags)
+        out.set(keys.REWARD, torch.tensor([float(terminated)]))
+        out.set(keys.TERMINATED, torch.tensor([terminated]))
+        out.set(keys.TRUNCATED, torch.tensor([truncated]))
+        out.set(keys.DONE, torch.tensor([terminated or truncated]))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self.scene._jitter_rng = np.random.default_rng(None if seed is None else seed + 1)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self.scene.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+    _reference = None
+    _style = np.zeros(4)
+    _style_t = (0.0, 1.0)
+    _stage = 0
+    _stage_override = None
+
+
+def _dataclass(cls, value):
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    try:
+        return cls(**dict(value))
+    except TypeError as err:
+        raise ValueError(f"bad {cls.__name__} options {dict(value)!r}: {err}") from None
