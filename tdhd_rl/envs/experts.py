@@ -94,8 +94,16 @@ def expert_action(priv: dict, stage: str) -> np.ndarray:
         tcp_l = priv["target_left_pos"]
         handover = np.array([0.0, 0.0, surface + float(priv["style"][2])])
         if grasped_left and not grasped_right:
-            left = _hold(priv, "left", _toward(tcp_l, handover, speed * 0.5), JAW_CLOSED)
-            held_still = np.linalg.norm(tcp_l - handover) < 0.004
+            # present the needle with its tangent along x, so its free end points at the
+            # right arm and the two instruments stay apart
+            current = priv["tcp_left_quat"]
+            across = np.array([0.0, 1.0, 0.0])
+            if np.dot(across, quat_rotate(current, [1.0, 0.0, 0.0])) < 0:
+                across = -across
+            left = (_toward(tcp_l, handover, speed * 0.5), tool_orientation("left", handover[0], across), JAW_CLOSED)
+            tangent = priv["left_grasp_tangent"]
+            aligned = abs(float(tangent[0])) > 0.97 * float(np.linalg.norm(tangent[:2]))
+            held_still = aligned and np.linalg.norm(priv["tcp_left_pos"] - handover) < 0.004
             right = (
                 _approach(priv, "right", priv["right_grasp_point"], priv["right_grasp_tangent"], close=True)
                 if held_still

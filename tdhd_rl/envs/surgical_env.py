@@ -162,9 +162,12 @@ class SurgicalEnv(EnvBase):
             out[f"tcp_{side}_pos"], out[f"tcp_{side}_quat"] = pos, quat
             out[f"jaw_{side}"] = scene.jaw_angles(side)
             out[f"target_{side}_pos"] = scene.targets[side]["pos"]
-        for side, t in (("left", self._style_t[0]), ("right", self._style_t[1])):
-            point, tangent = scene.needle_point(t)
-            out[f"{side}_grasp_point"], out[f"{side}_grasp_tangent"] = point, tangent
+        out["left_grasp_point"], out["left_grasp_tangent"] = scene.needle_point(self._style_t[0])
+        # the right arm takes the end of the arc on its own side (+x), clear of the left jaws
+        t = self._style_t[1]
+        if scene.needle_point(-t)[0][0] > scene.needle_point(t)[0][0]:
+            t = -t
+        out["right_grasp_point"], out["right_grasp_tangent"] = scene.needle_point(t)
         out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
         out["style"] = self._style.astype(np.float32)
         out["surface_z"] = np.array([scene.cfg.surface_z])
@@ -222,17 +225,19 @@ class SurgicalEnv(EnvBase):
             rng.uniform(0.6, 1.0),  # speed factor
             rng.uniform(0.012, 0.03),  # hover height [m]
             rng.uniform(0.04, 0.06),  # handover height [m]
-            rng.choice([-1.0, 1.0]),  # side of the arc the right arm grasps
+            rng.uniform(0.0, 1.0),  # unused; keeps the style vector layout
         ])
         # grasp points along the arc: left near the midpoint (within the reach tolerance), right
         # on one side, far enough from the left jaws
-        self._style_t = (rng.uniform(-0.1, 0.1), float(self._style[3]) * rng.uniform(0.9, 1.2))
+        t_right = rng.uniform(0.9, 1.2)
+        self._style_t = (rng.uniform(-0.1, 0.1), t_right)
         phantom_xy = rng.uniform(-r.phantom_xy, r.phantom_xy, 2)
         self.scene.reset(
             needle_xy=phantom_xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
             needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)),
             phantom_xy=phantom_xy,
         )
+
         d = self.disturbances
         self._shift_step = int(rng.integers(10, max(11, self.max_steps // 2))) if d.phantom_shift else -1
         self._queue = collections.deque()
