@@ -9,7 +9,7 @@ seed: 0
 num_envs: 4
 num_chunks: 8
 horizon: 50            # chunk length H predicted by the policy
-env:
+mock_env:
   max_steps: 300
   target_drift: 0.01   # disturbance: the target's random walk per step
 policy:

@@ -17,7 +17,7 @@ from tdhd_rl.transforms import ChunkExecutor
 
 
 def make_env(cfg: DictConfig) -> TransformedEnv:
-    base = MockDualArmEnv(batch_size=[cfg.num_envs], seed=cfg.seed, **cfg.env)
+    base = MockDualArmEnv(batch_size=[cfg.num_envs], seed=cfg.seed, **cfg.mock_env)
     strategy = hydra.utils.instantiate(cfg.strategy)
     return TransformedEnv(base, Compose(ChunkExecutor(horizon=cfg.horizon), strategy))
 

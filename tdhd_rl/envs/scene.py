@@ -24,7 +24,6 @@ from tdhd_rl.envs.geometry import (
     quat_rotate,
     quat_to_matrix,
     tool_quat,
-    tool_rotvec,
 )
 
 __all__ = ["ARMS", "SIM_SCALE", "SceneConfig", "SurgicalScene", "NeedleGeometry"]
@@ -79,8 +78,8 @@ class SceneConfig:
     fov: float = 50.0  #: vertical field of view of every camera [deg]
     #: grasp model: a grasp holds a torque up to grip_torque * cos(misalignment) about the jaw
     #: closing axis; beyond it the needle slips (rotates) at slip_rate per N m of excess
-    grip_torque: float = 4e-4
-    slip_rate: float = 400.0
+    grip_torque: float = 2e-4
+    slip_rate: float = 2000.0
     max_grasp_misalignment: float = math.radians(35.0)
 
     @property
@@ -277,6 +276,15 @@ class SurgicalScene:
         com = centre + quat_rotate(quat, self._needle_com)
         c.resetBasePositionAndOrientation(self.needle, (com * S).tolist(), quat.tolist())
         c.resetBaseVelocity(self.needle, [0, 0, 0], [0, 0, 0])
+
+    def shift_phantom(self, dxy: np.ndarray) -> None:
+        """Move the pad by ``dxy`` [m] (a disturbance); a needle lying loose on it moves along."""
+        c, S = self.client, SIM_SCALE
+        pos, quat = c.getBasePositionAndOrientation(self.phantom)
+        c.resetBasePositionAndOrientation(self.phantom, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
+        if not any(self.grasped(side) for side in ARMS):
+            pos, quat = c.getBasePositionAndOrientation(self.needle)
+            c.resetBasePositionAndOrientation(self.needle, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
 
     def needle_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Pose of the needle frame (origin at the arc centre, see :class:`NeedleGeometry`)."""

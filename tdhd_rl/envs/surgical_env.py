@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import collections
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -13,7 +13,7 @@ from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
 from tdhd_rl.envs.experts import STAGES, expert_action
-from tdhd_rl.envs.geometry import tool_quat, tool_rotvec
+from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.language import INSTRUCTIONS, TOKENIZER
 from tdhd_rl.envs.scene import ARMS, JAW_LIMIT, SceneConfig, SurgicalScene
 from tdhd_rl.envs.tasks import TASKS, TaskSpec
@@ -282,10 +282,13 @@ class SurgicalEnv(EnvBase):
     def _apply(self, action: np.ndarray) -> dict:
         """Safety-filter and apply one 14-D action, step the physics; return the clamp flags."""
         d, scene = self.disturbances, self.scene
-        if d.latency:
+        if d.latency:  # the action applied now is the one sent `latency` steps ago
             self._queue.append(action)
             if len(self._queue) <= d.latency:
-                action = np.concatenate([np.concatenate([scene.targets[s]["pos"], tool_rotvec(scene.targets[s]["quat"]), [scene.targets[s]["jaw"]]]) for s in ARMS])
+                action = np.concatenate([
+                    [*scene.targets[s]["pos"], *tool_rotvec(scene.targets[s]["quat"]), scene.targets[s]["jaw"]]
+                    for s in ARMS
+                ])
             else:
                 action = self._queue.popleft()
         flags = {f: False for f in SAFETY_FLAGS}
@@ -300,20 +303,9 @@ class SurgicalEnv(EnvBase):
             if d.needle_slip and scene.grasped(side) and self._rng.random() < d.needle_slip:
                 scene.grasps[side]["slip"] = float(self._rng.normal(0.0, d.slip_angle))
         if self._steps == self._shift_step:
-            self._shift_phantom()
+            scene.shift_phantom(self._rng.normal(0.0, d.phantom_shift, 2))
         scene.step_physics()
         return flags
-
-    def _shift_phantom(self) -> None:
-        scene, S = self.scene, 1.0
-        shift = self._rng.normal(0.0, self.disturbances.phantom_shift, 2)
-        pos, quat = scene.client.getBasePositionAndOrientation(scene.phantom)
-        from tdhd_rl.envs.scene import SIM_SCALE
-        scene.client.resetBasePositionAndOrientation(scene.phantom, [pos[0] + SIM_SCALE * shift[0], pos[1] + SIM_SCALE * shift[1], pos[2]], quat)
-        if not any(scene.grasped(s) for s in ARMS):
-            npos, nquat = scene.client.getBasePositionAndOrientation(scene.needle)
-            scene.client.resetBasePositionAndOrientation(scene.needle, [npos[0] + SIM_SCALE * shift[0], npos[1] + SIM_SCALE * shift[1], npos[2]], nquat)
-        del S
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(keys.ACTION)
