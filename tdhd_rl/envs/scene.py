@@ -7,13 +7,41 @@ contacts are fragile in Bullet at true scale; the conversion happens here and no
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
+
+_libc = ctypes.CDLL(None)
+
+
+@contextlib.contextmanager
+def _silence_stdout():
+    """PyBullet's C code prints a banner on connect; keep it off the process's stdout."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # stdout replaced (pytest capture, notebooks)
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), fd)
+        try:
+            yield
+        finally:
+            _libc.fflush(None)  # C stdio buffers what it printed: flush it to /dev/null
+            os.dup2(saved, fd)
+            os.close(saved)
+
+
 
 from tdhd_rl.envs.geometry import (
     convex_hull_contains,
@@ -132,7 +160,8 @@ class SurgicalScene:
 
     def __init__(self, config: SceneConfig | None = None):
         self.cfg = config or SceneConfig()
-        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        with _silence_stdout():
+            self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         c = self.client
         c.setTimeStep(1.0 / self.cfg.physics_hz)
         c.setGravity(0, 0, -9.81 * SIM_SCALE)
