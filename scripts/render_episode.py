@@ -177,10 +177,12 @@ def main(argv=None) -> dict:
 
         gif = Path(args.gif)
         clip = gif_frames(frames, args.gif_every, args.gif_scale)
-        duration = 1000.0 / args.fps  # ms per frame (imageio's pillow plugin)
+        # ms per frame (imageio's pillow plugin); GIF stores centiseconds, so round to 10 ms
+        duration = max(10, int(round(100.0 / args.fps)) * 10)
         _atomic_write(gif, lambda tmp: imageio.mimsave(tmp, clip, format="GIF", duration=duration, loop=0))
         summary["gif"] = str(gif)
         summary["gif_frames"] = len(clip)
+        summary["gif_fps"] = 1000.0 / duration
 
     print(f"task {args.task} seed {args.seed}: {outcome['steps']} steps (limit {outcome['max_steps']}), "
           f"terminated={outcome['terminated']} truncated={outcome['truncated']}")
@@ -191,7 +193,7 @@ def main(argv=None) -> dict:
     print(f"wrote {out} ({grid.size[0]}x{grid.size[1]} px, {out.stat().st_size / 1024:.0f} KiB, "
           f"keyframes at steps {picked})")
     if args.gif:
-        print(f"wrote {gif} ({summary['gif_frames']} frames at {args.fps:g} fps, "
+        print(f"wrote {gif} ({summary['gif_frames']} frames, {duration} ms each = {summary['gif_fps']:.1f} fps, "
               f"{gif.stat().st_size / 1024:.0f} KiB)")
     return summary
 

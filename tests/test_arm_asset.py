@@ -213,7 +213,7 @@ def test_home_pose_and_tool_frames(scene):
         to_tcp = (pos - cam_pos) / np.linalg.norm(pos - cam_pos)
         assert cam_rot[:, 2] @ to_tcp > math.cos(math.radians(12.0))
         assert cam_rot[:, 0] @ rot[:, 0] > 1 - 1e-9
-        assert np.linalg.norm((pos - cam_pos) / SCALE) == pytest.approx(math.hypot(0.065, 0.012), abs=1e-6)
+        assert np.linalg.norm((pos - cam_pos) / SCALE) == pytest.approx(math.hypot(0.025, 0.02), abs=1e-6)
         # jaws: closed at 0 (inner faces on the tool-axis plane), jaw1 opens to +x, jaw2 to -x
         for angle in (0.0, 0.5):
             _set(client, body, joints[6:], [angle, angle])

@@ -23,8 +23,9 @@ __all__ = ["JAW_CLOSED", "JAW_OPEN", "STYLE", "expert_action", "make_expert"]
 
 JAW_OPEN = 0.55
 JAW_CLOSED = 0.0
-#: style vector layout: speed factor, hover height [m], handover height [m], right grasp side
-STYLE = ("speed", "hover", "handover", "right_side")
+#: layout of ("privileged", "style"), drawn per episode by the env: speed factor, hover height
+#: above the grasp point [m], handover height above the pad [m]
+STYLE = ("speed", "hover", "handover")
 #: TCP height above the wire centre when grasping [m]: the jaw tips stay clear of the pad
 GRASP_HEIGHT = 0.0035
 _DT = 1.0 / 30.0
@@ -43,8 +44,8 @@ def _jaw_quat(side: str, point: np.ndarray, tangent: np.ndarray, current_quat: n
 def _toward(current: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
     delta = goal - current
     dist = float(np.linalg.norm(delta))
-    # slow down over the last centimetre for a smooth, precise arrival
-    step = min(dist, max(speed * min(1.0, dist / 0.01), 0.004) * _DT)
+    # slow down over the last 6 mm for a smooth, precise arrival
+    step = min(dist, max(speed * min(1.0, dist / 0.006), 0.008) * _DT)
     return current if dist < 1e-9 else current + delta * (step / dist)
 
 
@@ -63,9 +64,10 @@ def _approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, clo
         return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, JAW_OPEN
     if xy_err < 0.0008 and tcp[2] < grasp[2] + 0.001:
         return grasp, goal_quat, (JAW_CLOSED if close else JAW_OPEN)
-    if xy_err < 0.0015:
-        return _toward(setpoint, grasp, speed * 0.5), goal_quat, JAW_OPEN
-    if tcp[2] < hover_z - 0.004 and xy_err > 0.003:  # too low and off target: up first
+    if xy_err < 0.0015 or (xy_err < 0.003 and tcp[2] < hover_z - 0.004):
+        # above the wire (or already low and nearly there): descend, correcting sideways
+        return _toward(setpoint, grasp, speed * 0.7), goal_quat, JAW_OPEN
+    if tcp[2] < hover_z - 0.004:  # too low and off target: up first
         return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, JAW_OPEN
     return _toward(setpoint, np.array([grasp[0], grasp[1], hover_z]), speed), goal_quat, JAW_OPEN
 

@@ -101,8 +101,8 @@ class SceneConfig:
     max_speed: float = 0.08  #: TCP translational speed limit [m/s]
     max_angular_speed: float = 1.5  #: TCP rotational speed limit [rad/s]
     max_jaw_speed: float = 4.0  #: jaw opening speed limit [rad/s]
-    exterior_eye: tuple[float, float, float] = (0.0, -0.24, 0.26)
-    exterior_target: tuple[float, float, float] = (0.0, 0.0, 0.02)
+    exterior_eye: tuple[float, float, float] = (0.0, -0.15, 0.17)
+    exterior_target: tuple[float, float, float] = (0.0, 0.0, 0.03)
     fov: float = 50.0  #: vertical field of view of every camera [deg]
     #: grasp model: a grasp holds a torque up to grip_torque * cos(misalignment) about the jaw
     #: closing axis; beyond it the needle slips (rotates) at slip_rate per N m of excess
@@ -182,7 +182,7 @@ class SurgicalScene:
             lateralFriction=0.8,
         )
         table_col = c.createCollisionShape(p.GEOM_PLANE)
-        table_vis = c.createVisualShape(p.GEOM_BOX, halfExtents=[S * 0.6, S * 0.4, 0.001], rgbaColor=[0.35, 0.45, 0.55, 1])
+        table_vis = c.createVisualShape(p.GEOM_BOX, halfExtents=[S * 0.8, S * 0.8, 0.001], rgbaColor=[0.35, 0.45, 0.55, 1])
         self.table = c.createMultiBody(0, table_col, table_vis)
         self.needle = self._build_needle()
         self.arms = {}
@@ -266,7 +266,8 @@ class SurgicalScene:
             collisionFramePositions=positions, collisionFrameOrientations=orientations,
         )
         vis = c.createVisualShapeArray(
-            [p.GEOM_CYLINDER] * n, radii=[g.wire_radius * S * 1.6] * n, lengths=lengths,
+            # drawn thicker than it collides, so it spans pixels at 64 x 64
+            [p.GEOM_CYLINDER] * n, radii=[g.wire_radius * S * 3.0] * n, lengths=lengths,
             visualFramePositions=positions, visualFrameOrientations=orientations,
         )
         # PyBullet poses a base by its centre of mass: keep the offset to convert (needle_pose)
@@ -397,15 +398,18 @@ class SurgicalScene:
         flags["jaw"] = jaw_rate != float(jaw)
         return {"pos": boxed, "quat": quat, "jaw": jaw_rate}, flags
 
-    def set_target(self, side: str, target: dict) -> None:
+    def set_target(self, side: str, target: dict, *, tracking_error: np.ndarray | None = None) -> None:
+        """Command a (safety-filtered) target. ``tracking_error`` [m] displaces what the motors
+        track (actuation noise) without changing the setpoint the robot reports."""
         self.targets[side] = target
-        self._command(side)
+        self._command(side, tracking_error)
 
-    def _command(self, side: str) -> None:
+    def _command(self, side: str, tracking_error: np.ndarray | None = None) -> None:
         c, arm, t = self.client, self.arms[side], self.targets[side]
         lower, upper = arm["lower"], arm["upper"]
+        pos = t["pos"] if tracking_error is None else t["pos"] + tracking_error
         solution = c.calculateInverseKinematics(
-            arm["body"], arm["tcp"], (t["pos"] * SIM_SCALE).tolist(), t["quat"].tolist(),
+            arm["body"], arm["tcp"], (pos * SIM_SCALE).tolist(), t["quat"].tolist(),
             lowerLimits=lower + [0.0, 0.0], upperLimits=upper + [JAW_LIMIT, JAW_LIMIT],
             jointRanges=[u - l for l, u in zip(lower, upper)] + [JAW_LIMIT] * 2,
             restPoses=list(arm["home"]) + [0.0, 0.0], maxNumIterations=40, residualThreshold=1e-6,

@@ -225,7 +225,6 @@ class SurgicalEnv(EnvBase):
             rng.uniform(0.6, 1.0),  # speed factor
             rng.uniform(0.012, 0.03),  # hover height [m]
             rng.uniform(0.04, 0.06),  # handover height [m]
-            rng.uniform(0.0, 1.0),  # unused; keeps the style vector layout
         ])
         # grasp points along the arc: left near the midpoint (within the reach tolerance), right
         # on one side, far enough from the left jaws
@@ -249,10 +248,17 @@ class SurgicalEnv(EnvBase):
         self._reference = needle_frame(self.scene)
 
     def _run_setup(self) -> bool:
-        """Produce the state the predecessor stages leave, with the expert, without rendering."""
+        """Produce the state the predecessor stages leave, with the expert, without rendering
+        and without disturbances (they act on the evaluated stage only)."""
+        disturbances, self.disturbances = self.disturbances, Disturbances()
+        try:
+            return self._run_expert_stages()
+        finally:
+            self.disturbances = disturbances
+
+    def _run_expert_stages(self) -> bool:
         for stage in self.spec_task.setup_stages:
             for _ in range(TASKS[f"{self.spec_task.suite}_{stage}"].max_steps):
-                self._stage_override = stage
                 priv = self._privileged()
                 priv["stage_id"] = np.array(STAGES.index(stage))
                 self._apply(expert_action(priv, stage))
@@ -260,7 +266,7 @@ class SurgicalEnv(EnvBase):
                     break
             else:
                 return False
-        self._stage_override = None
+        self._queue.clear()  # the episode starts with no action in flight
         return True
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -295,9 +301,8 @@ class SurgicalEnv(EnvBase):
         for i, side in enumerate(ARMS):
             a = action[7 * i: 7 * i + 7]
             target, clamped = scene.safety_filter(side, a[0:3], a[3:6], a[6])
-            if d.actuation_noise:
-                target["pos"] = target["pos"] + self._rng.normal(0.0, d.actuation_noise, 3)
-            scene.set_target(side, target)
+            noise = self._rng.normal(0.0, d.actuation_noise, 3) if d.actuation_noise else None
+            scene.set_target(side, target, tracking_error=noise)
             for k, v in clamped.items():
                 flags[k] |= v
             if d.needle_slip and scene.grasped(side) and self._rng.random() < d.needle_slip:
@@ -347,10 +352,9 @@ class SurgicalEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
     _reference = None
-    _style = np.zeros(4)
+    _style = np.zeros(3)
     _style_t = (0.0, 1.0)
     _stage = 0
-    _stage_override = None
 
 
 def _dataclass(cls, value):

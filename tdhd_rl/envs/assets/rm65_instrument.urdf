@@ -36,11 +36,12 @@
                     hinge = 0.215 beyond the flange = 0.359 beyond the wrist centre.
                     z = tool axis outward (shaft -> jaw tips), x = jaw1 opening direction,
                     y = z cross x. Same orientation as the wrist / shaft / flange frames.
-      wrist_camera  frame (no geometry, 1e-4 kg) fixed to the shaft 0.050 before the wrist
-                    (flange z = 0.150), offset 0.012 along +y, rotated +8 deg about x so that
+      wrist_camera  frame (no geometry, 1e-4 kg) fixed to the shaft 0.010 before the wrist
+                    (flange z = 0.190), offset 0.020 along +y, rotated +30 deg about x so that
                     its z axis looks along the tool axis toward the jaws, tilted inward (it
-                    crosses the tool axis about 0.085 beyond the camera, ~0.02 beyond the tcp);
-                    its x axis is parallel to the tool x axis.
+                    crosses the tool axis about 0.035 beyond the camera, ~0.01 beyond the tcp),
+                    so both jaws and the grasp point are in view; its x axis is parallel to the
+                    tool x axis.
                     CAMERA CONVENTION (optical frame, as OpenCV / ROS REP-103 "_optical"):
                     view direction = link +z, image right = link +x, image down = link +y,
                     i.e. camera UP vector = link -y.
@@ -341,7 +342,7 @@
   <joint name="wrist_camera_joint" type="fixed">
     <parent link="shaft"/>
     <child link="wrist_camera"/>
-    <origin xyz="0 0.012 0.15" rpy="0.139626 0 0"/>
+    <origin xyz="0 0.02 0.19" rpy="0.519146 0 0"/>
   </joint>
 
   <link name="wrist_camera">
