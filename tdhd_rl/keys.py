@@ -44,6 +44,7 @@ __all__ = [
     "JOINT_POS",
     "LEFT_WRIST",
     "NOISE",
+    "NOISE_IN",
     "OBSERVATION",
     "PRIVILEGED",
     "RENDER",
@@ -78,6 +79,8 @@ ACTION_IS_PAD = ACTION_IS_PAD_KEY  #: "action_is_pad": [*B, H] chunk steps past 
 SAMPLES = (VLA_ACTION_KEY, "samples")
 #: the initial noises the sampler integrated, [*B, K, H, A] (z1, z1 + eps * eta_k, ...).
 NOISE = (VLA_ACTION_KEY, "noise")
+#: optional noise to integrate instead of drawing one, [*B, K, H, A] (reproducibility, tests).
+NOISE_IN = (VLA_ACTION_KEY, "noise_in")
 #: number of leading chunk actions to execute, int64 [*B] (written by a horizon strategy).
 EXEC_LEN = (VLA_ACTION_KEY, "exec_len")
 #: step-wise divergence between the sampled trajectories, float [*B, H].

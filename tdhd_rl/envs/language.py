@@ -23,8 +23,8 @@ class InstructionTokenizer:
     PAD, UNK = 0, 1
 
     def __init__(self, texts, *, length: int = 16):
-        words = sorted({w for t in texts for w in self.split(t)})
-        self.vocab = {w: i + 2 for i, w in enumerate(words)}
+        self.words = sorted({w for t in texts for w in self.split(t)})
+        self.vocab = {w: i + 2 for i, w in enumerate(self.words)}
         self.length = length
 
     @staticmethod
@@ -35,8 +35,14 @@ class InstructionTokenizer:
     def vocab_size(self) -> int:
         return len(self.vocab) + 2
 
-    def encode(self, text: str) -> np.ndarray:
-        ids = [self.vocab.get(w, self.UNK) for w in self.split(text)][: self.length]
+    def encode(self, text: str, *, strict: bool = False) -> np.ndarray:
+        """Word ids padded to ``length``; ``strict`` raises on a word outside the vocabulary."""
+        words = self.split(text)
+        if strict:
+            unknown = [w for w in words if w not in self.vocab]
+            if unknown:
+                raise ValueError(f"instruction {text!r} has words outside the tokenizer's vocabulary: {unknown}.")
+        ids = [self.vocab.get(w, self.UNK) for w in words][: self.length]
         return np.array(ids + [self.PAD] * (self.length - len(ids)), dtype=np.int64)
 
 

@@ -1,1 +1,27 @@
-"""Policy modules (prefix encoder, action expert, flow-matching sampler)."""
+"""The flow-matching VLA policy as TensorDict modules.
+
+>>> from tdhd_rl.modules import make_policy
+>>> policy = make_policy({"variant": "pi05", "num_samples": 2}, seed=0)   # doctest: +SKIP
+>>> td = policy(env.reset())                    # ("vla_action", "samples") [K, H, A]  # doctest: +SKIP
+"""
+from tdhd_rl.modules.action_expert import ActionExpert
+from tdhd_rl.modules.config import PolicyConfig
+from tdhd_rl.modules.normalization import Normalizer, compute_stats
+from tdhd_rl.modules.policy import FlowMatchingLoss, FlowMatchingPolicy, load_policy, make_policy, save_policy
+from tdhd_rl.modules.prefix_encoder import PrefixEncoder
+from tdhd_rl.modules.sampler import FlowMatchingSampler, euler_integrate
+
+__all__ = [
+    "ActionExpert",
+    "FlowMatchingLoss",
+    "FlowMatchingPolicy",
+    "FlowMatchingSampler",
+    "Normalizer",
+    "PolicyConfig",
+    "PrefixEncoder",
+    "compute_stats",
+    "euler_integrate",
+    "load_policy",
+    "make_policy",
+    "save_policy",
+]

@@ -12,12 +12,14 @@ from tdhd_rl.transforms.horizon_rule import (
 )
 from tdhd_rl.transforms.strategy import HorizonStrategy, samples_divergence
 from tdhd_rl.transforms.tdhd import TDHDTransform
+from tdhd_rl.transforms.unnormalize import UnnormalizeChunk
 
 __all__ = [
     "ChunkExecutor",
     "FixedHorizon",
     "HorizonStrategy",
     "TDHDTransform",
+    "UnnormalizeChunk",
     "calibrate_thresholds",
     "samples_divergence",
     "select_horizon",

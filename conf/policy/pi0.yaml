@@ -1,0 +1,15 @@
+# pi0-style flow-matching VLA: proprioception as a suffix token, flow time mixed into the
+# action tokens by an MLP. Fields: tdhd_rl.modules.PolicyConfig (docs/policy.md).
+variant: pi0
+image_size: [64, 64]
+horizon: 50
+tokens_per_view: 4
+width: 128
+expert_width: 64
+depth: 4
+heads: 4
+head_dim: 32
+num_steps: 10
+num_samples: 2        # K = 2 for TDHD; 1 for the fixed-horizon baselines
+eps: 0.1              # z2 = z1 + eps * eta
+normalization: zscore

@@ -1,0 +1,70 @@
+"""Configuration of the flow-matching VLA policy (one dataclass, checked on construction)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from tdhd_rl import keys
+
+__all__ = ["PolicyConfig"]
+
+
+@dataclass
+class PolicyConfig:
+    """Sizes and options of the policy. Defaults are the CPU-trainable default model.
+
+    The prefix encoder (conv stem per view + transformer) is the large network and the action
+    expert the small one, as in pi0 (Gemma-2B + Gemma-300M); they share the number of layers,
+    heads and head size because every expert layer attends to the prefix keys and values of
+    the encoder layer of the same depth.
+    """
+
+    variant: str = "pi05"  #: "pi0" (state as a suffix token, time mixed into action tokens) or "pi05" (discretized state in the prefix, time through adaptive RMSNorm)
+    cameras: tuple[str, ...] = keys.CAMERAS
+    image_size: tuple[int, int] = (64, 64)  #: (height, width) the encoder expects
+    action_dim: int = 14
+    state_dim: int = 28
+    horizon: int = 50  #: H, actions per chunk
+    tokens_per_view: int = 4  #: image tokens per camera (adaptive pooling to a square grid)
+    stem_channels: tuple[int, ...] = (16, 32, 64)  #: conv stem, one stride-2 conv per entry
+    width: int = 128  #: prefix encoder width
+    mlp_ratio: int = 4
+    expert_width: int = 64  #: action expert width
+    expert_mlp_ratio: int = 2
+    depth: int = 4  #: layers of both transformers
+    heads: int = 4
+    head_dim: int = 32
+    max_text_tokens: int = 16
+    state_bins: int = 256  #: pi05: bins of the discretized state tokens (openpi uses 256)
+    num_steps: int = 10  #: Euler steps from tau = 1 (noise) to tau = 0 (actions)
+    num_samples: int = 2  #: K trajectories per chunk (1 for fixed-horizon baselines)
+    eps: float = 0.1  #: perturbation scale of z_k = z1 + eps * eta_k
+    normalization: str = "quantile"  #: "zscore" (pi0) or "quantile" (pi05) for actions and state
+    time_beta: tuple[float, float] = (1.5, 1.0)  #: training time distribution Beta(a, b) * 0.999 + 0.001 (openpi)
+    extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
+
+    def __post_init__(self):
+        self.cameras = tuple(self.cameras)
+        self.image_size = tuple(int(v) for v in self.image_size)
+        self.stem_channels = tuple(int(v) for v in self.stem_channels)
+        self.time_beta = tuple(float(v) for v in self.time_beta)
+        if self.variant not in ("pi0", "pi05"):
+            raise ValueError(f"variant must be 'pi0' or 'pi05', got {self.variant!r}.")
+        if self.normalization not in ("zscore", "quantile"):
+            raise ValueError(f"normalization must be 'zscore' or 'quantile', got {self.normalization!r}.")
+        for name in ("action_dim", "state_dim", "horizon", "width", "expert_width", "depth", "heads",
+                     "head_dim", "num_steps", "num_samples", "max_text_tokens", "state_bins"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        side = round(self.tokens_per_view ** 0.5)
+        if side * side != self.tokens_per_view:
+            raise ValueError(f"tokens_per_view must be a square number (a pooled grid), got {self.tokens_per_view}.")
+        if not self.cameras:
+            raise ValueError("the policy needs at least one camera.")
+        if min(self.image_size) < 2 ** len(self.stem_channels):
+            raise ValueError(f"image_size {self.image_size} is too small for {len(self.stem_channels)} stride-2 convs.")
+        if not self.eps > 0:
+            raise ValueError(f"eps must be positive, got {self.eps!r}.")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,166 @@
+"""The full flow-matching VLA policy, its training loss, and checkpoints."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torch import nn
+
+from tdhd_rl import keys
+from tdhd_rl.envs.language import TOKENIZER, InstructionTokenizer
+from tdhd_rl.modules.action_expert import ActionExpert
+from tdhd_rl.modules.config import PolicyConfig
+from tdhd_rl.modules.normalization import Normalizer
+from tdhd_rl.modules.prefix_encoder import KV_CACHE, NORM_STATE, PREFIX_MASK, PrefixEncoder
+from tdhd_rl.modules.sampler import FlowMatchingSampler
+
+__all__ = ["FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
+
+
+class FlowMatchingPolicy(TensorDictSequential):
+    """``TensorDictSequential(PrefixEncoder, FlowMatchingSampler)``: observations in torchrl's
+    canonical VLA layout in, ``("vla_action", "samples")`` ``[*B, K, H, A]`` (normalized) out.
+
+    Put a horizon strategy after it (``TDHDTransform``, ``FixedHorizon``) and then
+    :class:`UnnormalizeChunk`, or the strategy + executor in the env stack. The chunk is
+    unnormalized only after the strategy has measured the divergence.
+    """
+
+    def __init__(self, config: PolicyConfig, encoder: PrefixEncoder, sampler: FlowMatchingSampler, action_normalizer: Normalizer):
+        super().__init__(encoder, sampler)
+        self.config = config
+        self.action_normalizer = action_normalizer
+
+    @property
+    def encoder(self) -> PrefixEncoder:
+        return self.module[0]
+
+    @property
+    def sampler(self) -> FlowMatchingSampler:
+        return self.module[1]
+
+    @property
+    def tokenizer(self) -> InstructionTokenizer:
+        return self.encoder.tokenizer
+
+    def unnormalizer(self, **kwargs):
+        """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with this policy's action statistics."""
+        from tdhd_rl.transforms.unnormalize import UnnormalizeChunk
+
+        return UnnormalizeChunk(self.action_normalizer, **kwargs)
+
+
+def make_policy(
+    config: PolicyConfig | dict | None = None,
+    *,
+    action_stats: dict | None = None,
+    state_stats: dict | None = None,
+    tokenizer: InstructionTokenizer | None = None,
+    seed: int | None = None,
+    pretrained_stem: nn.Module | None = None,
+) -> FlowMatchingPolicy:
+    """Build the policy. ``config`` may be a :class:`PolicyConfig` or a dict of its fields (a
+    Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization; the tokenizer
+    to the task suites' instructions. ``seed`` seeds the weights and the sampler's generator."""
+    if config is None:
+        config = PolicyConfig()
+    elif not isinstance(config, PolicyConfig):
+        config = PolicyConfig(**{k: v for k, v in dict(config).items() if k != "_target_"})
+    if seed is not None:
+        torch.manual_seed(seed)  # weight initialization only; sampling uses its own generator
+    tokenizer = tokenizer or TOKENIZER
+    state_norm = Normalizer(config.state_dim, config.normalization, state_stats)
+    action_norm = Normalizer(config.action_dim, config.normalization, action_stats)
+    encoder = PrefixEncoder(config, tokenizer, state_norm, pretrained_stem=pretrained_stem)
+    generator = torch.Generator()
+    if seed is not None:
+        generator.manual_seed(seed)
+    sampler = FlowMatchingSampler(
+        ActionExpert(config), num_samples=config.num_samples, eps=config.eps, num_steps=config.num_steps, generator=generator
+    )
+    return FlowMatchingPolicy(config, encoder, sampler, action_norm)
+
+
+class FlowMatchingLoss(nn.Module):
+    """Flow-matching BC loss: ``x_tau = tau z + (1 - tau) A``, target ``z - A``, MSE over the
+    valid chunk steps: ``"action_is_pad"`` marks the steps past an episode end, which repeat the
+    episode's last action as expert input and are left out of the loss.
+    ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
+
+    Reads the observation keys, ``("vla_action", "chunk")`` (unnormalized target actions
+    ``[B, H, A]``) and optionally ``"action_is_pad"`` ``[B, H]``; returns ``TensorDict(loss=...)``.
+    """
+
+    def __init__(self, policy: FlowMatchingPolicy, *, generator: torch.Generator | None = None):
+        super().__init__()
+        self.policy = policy
+        a, b = policy.config.time_beta
+        self.time_dist = torch.distributions.Beta(torch.tensor(a), torch.tensor(b))
+        self.generator = generator
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        policy = self.policy
+        td = policy.encoder(batch.select(*policy.encoder.in_keys, strict=False).copy())
+        target = policy.action_normalizer.normalize(batch.get(keys.CHUNK).float())  # [B, H, A]
+        n = target.shape[0]
+        pad = batch.get(keys.ACTION_IS_PAD, None)
+        valid = torch.ones(target.shape[:2], dtype=torch.bool, device=target.device) if pad is None else ~pad.reshape(target.shape[:2])
+        if pad is not None:
+            # steps past the episode end repeat its last action (what the expert tokens see as
+            # input) and are left out of the loss
+            last = (valid.sum(-1) - 1).clamp_min(0)
+            held = target.gather(1, last.view(n, 1, 1).expand(n, 1, target.shape[-1]))
+            target = torch.where(valid.unsqueeze(-1), target, held)
+        target = target.unsqueeze(1)  # one sample per example: K = 1
+        noise = torch.randn(target.shape, generator=self.generator).to(target)
+        u = torch.rand(n, 1, generator=self.generator)
+        # inverse-CDF draw of Beta(a, 1) keeps the generator in charge when b = 1
+        a, b = policy.config.time_beta
+        tau = (u ** (1.0 / a) if b == 1.0 else self.time_dist.sample((n, 1))).to(target) * 0.999 + 0.001
+        x_tau = tau[..., None, None] * noise + (1 - tau[..., None, None]) * target
+        kv = td.get(KV_CACHE)
+        v = policy.sampler.expert(x_tau, tau, kv, td.get(PREFIX_MASK), td.get(NORM_STATE))
+        err = (v - (noise - target)).pow(2).mean(-1).squeeze(1)  # [B, H]
+        loss = (err * valid).sum() / valid.sum().clamp_min(1)
+        return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
+
+
+# -- checkpoints ------------------------------------------------------------------------------------
+def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | None = None) -> Path:
+    """Write config, tokenizer vocabulary, normalization stats and weights (atomically).
+
+    The file holds tensors, numbers, strings, lists and dicts only, so :func:`load_policy` reads
+    it with ``torch.load(weights_only=True)``: no arbitrary pickle on load."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": "tdhd_rl.policy/1",
+        "config": policy.config.to_dict(),
+        "tokenizer": {"words": list(policy.tokenizer.words), "length": policy.tokenizer.length},
+        "action_stats": policy.action_normalizer.stats(),
+        "state_stats": policy.encoder.state_normalizer.stats(),
+        "state_dict": policy.state_dict(),
+        "extra": extra or {},
+    }
+    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".tmp") as f:
+        torch.save(payload, f)
+    os.replace(f.name, path)
+    return path
+
+
+def load_policy(path: str | Path) -> FlowMatchingPolicy:
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if payload.get("format") != "tdhd_rl.policy/1":
+        raise ValueError(f"{path}: not a tdhd_rl policy checkpoint (format {payload.get('format')!r}).")
+    tok = payload["tokenizer"]
+    tokenizer = InstructionTokenizer(tok["words"], length=tok["length"])
+    policy = make_policy(
+        PolicyConfig(**payload["config"]), action_stats=payload["action_stats"],
+        state_stats=payload["state_stats"], tokenizer=tokenizer,
+    )
+    policy.load_state_dict(payload["state_dict"])
+    return policy

@@ -1,0 +1,74 @@
+"""The batched flow-matching sampler: K nearby noises, one velocity field, one batch."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from tdhd_rl import keys
+from tdhd_rl.modules.action_expert import ActionExpert
+from tdhd_rl.modules.prefix_encoder import KV_CACHE, NORM_STATE, PREFIX_MASK
+
+__all__ = ["FlowMatchingSampler", "euler_integrate"]
+
+
+def euler_integrate(expert: ActionExpert, noise, kv, prefix_mask, state, num_steps: int) -> torch.Tensor:
+    """Integrate ``dx/dtau = v(x, tau)`` from ``tau = 1`` (noise) to ``tau = 0`` (actions) with
+    ``num_steps`` Euler steps (openpi ``sample_actions``: ``dt = -1 / num_steps``). The prefix
+    cache is only read; nothing is mutated between steps."""
+    x = noise
+    dt = -1.0 / num_steps
+    tau = torch.ones(noise.shape[:2], device=noise.device, dtype=noise.dtype)
+    for _ in range(num_steps):
+        x = x + dt * expert(x, tau, kv, prefix_mask, state)
+        tau = tau + dt
+    return x
+
+
+class FlowMatchingSampler(TensorDictModuleBase):
+    """Sample K chunks per env from one prefix KV cache, in one batch.
+
+    Draws ``z1 ~ N(0, I)`` and ``z_k = z1 + eps * eta_k`` (k = 2..K), integrates all K through the
+    same velocity field, and writes ``("vla_action", "samples")`` ``[*B, K, H, A]`` (normalized
+    action space), the noise ``("vla_action", "noise")`` and sample 0 at ``("vla_action",
+    "chunk")``. A noise given at ``("vla_action", "noise_in")`` is integrated instead of a fresh
+    one, so the same noise and context give the same chunk bit for bit. The one Euler loop of
+    the project.
+    """
+
+    def __init__(self, expert: ActionExpert, *, num_samples: int, eps: float, num_steps: int, generator: torch.Generator | None = None):
+        super().__init__()
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
+        self.expert = expert
+        self.num_samples, self.eps, self.num_steps = num_samples, float(eps), num_steps
+        self.generator = generator
+        self.in_keys = [KV_CACHE, PREFIX_MASK, NORM_STATE]
+        self.out_keys = [keys.SAMPLES, keys.NOISE, keys.CHUNK]
+
+    def draw_noise(self, batch: int, device, dtype=torch.float32) -> torch.Tensor:
+        cfg = self.expert.config
+        shape = (batch, 1, cfg.horizon, cfg.action_dim)
+        z1 = torch.randn(shape, generator=self.generator, dtype=dtype).to(device)
+        if self.num_samples == 1:
+            return z1
+        eta = torch.randn((batch, self.num_samples - 1, *shape[2:]), generator=self.generator, dtype=dtype).to(device)
+        return torch.cat([z1, z1 + self.eps * eta], dim=1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch_shape = tensordict.batch_size
+        kv = tensordict.get(KV_CACHE)
+        kv = kv.reshape(-1, *kv.shape[-5:])
+        mask = tensordict.get(PREFIX_MASK).reshape(kv.shape[0], -1)
+        state = tensordict.get(NORM_STATE).reshape(kv.shape[0], -1)
+        noise = tensordict.get(keys.NOISE_IN, None)
+        if noise is None:
+            noise = self.draw_noise(kv.shape[0], kv.device, kv.dtype)
+        else:
+            noise = noise.reshape(kv.shape[0], *noise.shape[-3:])
+        samples = euler_integrate(self.expert, noise, kv, mask, state, self.num_steps)
+        samples = samples.reshape(*batch_shape, *samples.shape[1:])
+        tensordict.set(keys.SAMPLES, samples)
+        tensordict.set(keys.NOISE, noise.reshape(*batch_shape, *noise.shape[1:]))
+        tensordict.set(keys.CHUNK, samples[..., 0, :, :])
+        return tensordict

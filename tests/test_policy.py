@@ -1,0 +1,220 @@
+"""The flow-matching VLA policy: shapes, determinism, the shared prefix, learning, checkpoints."""
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import NonTensorStack, TensorDict
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, TransformedEnv
+
+from tdhd_rl import keys
+from tdhd_rl.envs import make_env
+from tdhd_rl.envs.language import TOKENIZER
+from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
+from tdhd_rl.transforms import ChunkExecutor, TDHDTransform
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+TINY = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2,
+            head_dim=16, horizon=8, num_steps=4)
+STEPS = 250
+INSTRUCTION = "move the left instrument to the needle midpoint"
+
+
+def observations(batch=3, size=(16, 16), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict(
+        {keys.camera_key(c): torch.randint(0, 256, (batch, 3, *size), generator=g, dtype=torch.uint8) for c in keys.CAMERAS},
+        batch_size=[batch],
+    )
+    td[keys.STATE] = torch.rand(batch, 28, generator=g) * 2 - 1
+    td[keys.INSTRUCTION] = NonTensorStack(*[INSTRUCTION] * batch)
+    return td
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+@pytest.mark.parametrize("num_samples", [1, 2, 3])
+def test_shapes_and_dtypes(variant, num_samples):
+    policy = make_policy({**TINY, "variant": variant, "num_samples": num_samples}, seed=0)
+    out = policy(observations())
+    assert out[keys.SAMPLES].shape == (3, num_samples, 8, 14) and out[keys.SAMPLES].dtype == torch.float32
+    assert out[keys.NOISE].shape == (3, num_samples, 8, 14)
+    assert torch.equal(out[keys.CHUNK], out[keys.SAMPLES][:, 0])
+    assert bool(torch.isfinite(out[keys.SAMPLES]).all())
+
+
+def test_unbatched_observation():
+    policy = make_policy(TINY, seed=0)
+    out = policy(observations(1)[0])
+    assert out[keys.SAMPLES].shape == (2, 8, 14)
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+def test_deterministic_given_the_noise(variant):
+    policy = make_policy({**TINY, "variant": variant}, seed=0)
+    obs = observations()
+    first = policy(obs.clone())
+    again = obs.clone()
+    again[keys.NOISE_IN] = first[keys.NOISE]
+    assert torch.equal(policy(again)[keys.SAMPLES], first[keys.SAMPLES])  # bit for bit
+    # two policies from the same seed draw the same noises
+    assert torch.equal(make_policy({**TINY, "variant": variant}, seed=0)(obs.clone())[keys.SAMPLES], first[keys.SAMPLES])
+
+
+@pytest.mark.parametrize("num_samples", [1, 2, 4])
+def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
+    policy = make_policy({**TINY, "num_samples": num_samples}, seed=0)
+    for i in range(3):
+        policy(observations())
+        assert policy.encoder.calls == i + 1
+
+
+def test_trajectories_differ_only_through_their_noise():
+    policy = make_policy({**TINY, "num_samples": 3}, seed=0)
+    obs = observations()
+    z = torch.randn(3, 1, 8, 14).expand(3, 3, 8, 14).clone()
+    same = obs.clone()
+    same[keys.NOISE_IN] = z
+    samples = policy(same)[keys.SAMPLES]
+    torch.testing.assert_close(samples[:, 1], samples[:, 0], rtol=0, atol=1e-6)  # same noise, same chunk
+    out = policy(obs.clone())
+    assert not torch.allclose(out[keys.SAMPLES][:, 1], out[keys.SAMPLES][:, 0])
+    # the perturbed copies stay close to z1: z_k - z1 = eps * eta
+    noise = out[keys.NOISE]
+    assert (noise[:, 1:] - noise[:, :1]).std().item() == pytest.approx(0.1, rel=0.2)
+    # one batched pass equals K separate passes with the same noises
+    single = make_policy({**TINY, "num_samples": 1}, seed=0)
+    single.load_state_dict(policy.state_dict())
+    for k in range(3):
+        alone = obs.clone()
+        alone[keys.NOISE_IN] = noise[:, k : k + 1]
+        torch.testing.assert_close(single(alone)[keys.SAMPLES][:, 0], out[keys.SAMPLES][:, k], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+def test_gradients_reach_every_parameter(variant):
+    policy = make_policy({**TINY, "variant": variant}, seed=0)
+    batch = observations(4)
+    batch[keys.CHUNK] = torch.randn(4, 8, 14)
+    FlowMatchingLoss(policy)(batch)["loss"].backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    assert missing == []
+
+
+def test_padding_is_masked():
+    policy = make_policy(TINY, seed=0)
+    batch = observations(2)
+    batch[keys.CHUNK] = torch.randn(2, 8, 14)
+    pad = torch.zeros(2, 8, dtype=torch.bool)
+    pad[:, 4:] = True
+    batch[keys.ACTION_IS_PAD] = pad
+    loss = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
+    a = loss(batch)["loss"]
+    batch[keys.CHUNK][:, 4:] = 1e3  # garbage past the episode end must not matter
+    b = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))(batch)["loss"]
+    torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+def test_overfits_a_tiny_dataset(variant):
+    # 64 samples whose action chunks are a fixed function of the state: the flow-matching loss
+    # can go to ~0 there, and must fall at least 10x
+    torch.manual_seed(0)
+    data = observations(64, seed=1)
+    w = torch.randn(28, 14) * 0.3
+    ramp = torch.linspace(0, 1, 8).view(1, 8, 1)
+    actions = torch.tanh(data[keys.STATE] @ w).unsqueeze(1) * (1 + ramp)
+    data[keys.CHUNK] = actions
+    stats = compute_stats(actions)
+    policy = make_policy({**TINY, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), seed=0)
+    loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(STEPS):
+        loss = loss_fn(data)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    start, end = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+    print(f"{variant}: loss {start:.3f} -> {end:.4f} ({start / end:.0f}x)")
+    assert end < start / 10, (start, end)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    policy = make_policy({**TINY, "variant": "pi0", "normalization": "zscore"},
+                         action_stats=compute_stats(torch.randn(100, 14) * 3 + 1), seed=0)
+    path = save_policy(policy, tmp_path / "ckpt" / "policy.pt")
+    restored = load_policy(path)
+    assert restored.config == policy.config
+    assert restored.tokenizer.vocab == policy.tokenizer.vocab
+    obs = observations()
+    obs[keys.NOISE_IN] = torch.randn(3, 2, 8, 14)
+    assert torch.equal(restored(obs.clone())[keys.SAMPLES], policy(obs.clone())[keys.SAMPLES])
+    torch.testing.assert_close(restored.action_normalizer.mean, policy.action_normalizer.mean)
+    assert not list(tmp_path.glob("ckpt/*.tmp"))  # written atomically
+    # only plain data is stored: weights_only loading works
+    assert torch.load(path, weights_only=True)["format"] == "tdhd_rl.policy/1"
+
+
+class TestBadInputs:
+    def setup_method(self):
+        self.policy = make_policy(TINY, seed=0)
+
+    def test_missing_camera(self):
+        obs = observations()
+        del obs[keys.camera_key("right_wrist")]
+        with pytest.raises(KeyError, match="right_wrist"):
+            self.policy(obs)
+
+    def test_wrong_image_size(self):
+        obs = observations(size=(32, 32))
+        with pytest.raises(ValueError, match=r"expected uint8 images \[\*B, 3, 16, 16\], got \(3, 32, 32\)"):
+            self.policy(obs)
+
+    def test_unknown_token(self):
+        obs = observations()
+        obs[keys.INSTRUCTION] = NonTensorStack(*["suture the wound"] * 3)
+        with pytest.raises(ValueError, match=r"outside the tokenizer's vocabulary: \['suture', 'wound'\]"):
+            self.policy(obs)
+
+    @pytest.mark.parametrize("field, value", [("variant", "pi1"), ("horizon", 0), ("tokens_per_view", 3), ("normalization", "minmax")])
+    def test_bad_config(self, field, value):
+        with pytest.raises(ValueError, match=field):
+            PolicyConfig(**{field: value})
+
+
+@pytest.mark.parametrize("name", ["pi0", "pi05"])
+def test_hydra_policy_configs(name):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(overrides=[f"+policy={name}"])
+    policy = make_policy(dict(cfg.policy))
+    assert policy.config.variant == name
+
+
+def test_collector_runs_the_policy_in_front_of_the_gate():
+    base = make_env("needle_reach", seed=0)
+    policy = make_policy({"horizon": 30, "num_steps": 4}, seed=0)
+    env = TransformedEnv(
+        base, Compose(ChunkExecutor(horizon=30), policy.unnormalizer(), TDHDTransform(s_min=2, s_max=20))
+    )
+    collector = Collector(env, policy, frames_per_batch=2, total_frames=2, auto_register_policy_transforms=False)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch[keys.SAMPLES].shape == (2, 2, 30, 14)
+    steps = batch["next", keys.EXEC_STEPS]
+    assert bool(((steps >= 1) & (steps <= 20)).all())
+
+
+def test_gate_after_the_policy_then_unnormalize():
+    policy = make_policy({**TINY, "normalization": "zscore"}, action_stats={
+        "mean": torch.full((14,), 5.0), "std": torch.full((14,), 2.0), "q01": torch.zeros(14), "q99": torch.ones(14)}, seed=0)
+    full = TensorDictSequential(policy, TDHDTransform(s_min=1, s_max=8), policy.unnormalizer())
+    out = full(observations())
+    torch.testing.assert_close(out[keys.CHUNK], out[keys.SAMPLES][:, 0] * (2.0 + 1e-6) + 5.0)
+    assert out[keys.EXEC_LEN].shape == (3,)
+
+
+def test_tokenizer_is_the_suites():
+    assert make_policy(TINY).tokenizer.vocab == TOKENIZER.vocab
