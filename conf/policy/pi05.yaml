@@ -3,12 +3,12 @@
 variant: pi05
 image_size: [64, 64]
 horizon: 50
-tokens_per_view: 4
-width: 128
-expert_width: 64
+tokens_per_view: 16
+width: 256
+expert_width: 48
 depth: 4
 heads: 4
-head_dim: 32
+head_dim: 16
 num_steps: 10
 num_samples: 2        # K = 2 for TDHD; 1 for the fixed-horizon baselines
 eps: 0.1              # z2 = z1 + eps * eta

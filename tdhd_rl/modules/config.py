@@ -12,6 +12,12 @@ __all__ = ["PolicyConfig"]
 class PolicyConfig:
     """Sizes and options of the policy. Defaults are the CPU-trainable default model.
 
+    Default sizes (docs/benchmarks.md): prefix encoder 1.9 M parameters (16 tokens per view),
+    action expert 0.13 M (15x smaller); one chunk with K = 2 takes ~18 ms on 2 CPU cores, 1.23x
+    a single sample; training runs ~136 samples/s at batch 64. A 4-token-per-view, width-128
+    encoder trains 2.4x faster but makes the encoder too cheap for the shared-prefix pair to
+    pay off (b/a 1.35).
+
     The prefix encoder (conv stem per view + transformer) is the large network and the action
     expert the small one, as in pi0 (Gemma-2B + Gemma-300M); they share the number of layers,
     heads and head size because every expert layer attends to the prefix keys and values of
@@ -24,15 +30,15 @@ class PolicyConfig:
     action_dim: int = 14
     state_dim: int = 28
     horizon: int = 50  #: H, actions per chunk
-    tokens_per_view: int = 4  #: image tokens per camera (adaptive pooling to a square grid)
+    tokens_per_view: int = 16  #: image tokens per camera (adaptive pooling to a square grid)
     stem_channels: tuple[int, ...] = (16, 32, 64)  #: conv stem, one stride-2 conv per entry
-    width: int = 128  #: prefix encoder width
+    width: int = 256  #: prefix encoder width
     mlp_ratio: int = 4
-    expert_width: int = 64  #: action expert width
+    expert_width: int = 48  #: action expert width
     expert_mlp_ratio: int = 2
     depth: int = 4  #: layers of both transformers
     heads: int = 4
-    head_dim: int = 32
+    head_dim: int = 16
     max_text_tokens: int = 16
     state_bins: int = 256  #: pi05: bins of the discretized state tokens (openpi uses 256)
     num_steps: int = 10  #: Euler steps from tau = 1 (noise) to tau = 0 (actions)

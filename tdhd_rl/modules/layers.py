@@ -90,8 +90,8 @@ class ExpertLayer(nn.Module):
     layer of the same depth and, bidirectionally, to the suffix itself.
 
     The suffix carries a sample dim (``[B, K, T, D]``) that the prefix cache (``[B, H, T_p, d]``)
-    does not: the K trajectories share the cache through broadcasting, so it is neither copied
-    nor modified between Euler steps.
+    does not: the K trajectories share the one cache, which is neither copied nor modified
+    between Euler steps.
     """
 
     def __init__(self, width: int, heads: int, head_dim: int, mlp_ratio: int, cond_dim: int | None):
@@ -104,14 +104,18 @@ class ExpertLayer(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, mlp_ratio * width), nn.GELU(), nn.Linear(mlp_ratio * width, width))
 
     def forward(self, y, prefix_k, prefix_v, prefix_mask, cond=None):
-        q, k, v = (_split_heads(t, self.heads) for t in self.qkv(self.norm1(y, cond)).chunk(3, dim=-1))
-        pk, pv = prefix_k.unsqueeze(1), prefix_v.unsqueeze(1)  # broadcast over the K samples
-        scores_p = (q @ pk.transpose(-1, -2)) * self.scale
+        B, K, T, _ = y.shape
+        H = self.heads
+        q, k, v = (t.unflatten(-1, (H, -1)).permute(0, 3, 1, 2, 4) for t in self.qkv(self.norm1(y, cond)).chunk(3, dim=-1))
+        # [B, H, K, T, d]. The K samples' queries are stacked along the token axis against the
+        # one prefix cache [B, H, T_p, d]: a plain batched matmul, the cache is never copied.
+        n_p = prefix_k.shape[-2]
+        scores_p = (q.reshape(B, H, K * T, -1) @ prefix_k.transpose(-1, -2)).view(B, H, K, T, n_p) * self.scale
         scores_p = scores_p.masked_fill(~prefix_mask[:, None, None, None, :], float("-inf"))
-        scores_s = (q @ k.transpose(-1, -2)) * self.scale
+        scores_s = (q @ k.transpose(-1, -2)) * self.scale  # each sample attends to its own suffix
         weights = torch.softmax(torch.cat([scores_p, scores_s], dim=-1), dim=-1)
-        n_p = pk.shape[-2]
-        attn = weights[..., :n_p] @ pv + weights[..., n_p:] @ v
-        y = y + self.out(_merge_heads(attn))
+        attn = (weights[..., :n_p].reshape(B, H, K * T, n_p) @ prefix_v).view(B, H, K, T, -1)
+        attn = attn + weights[..., n_p:] @ v
+        y = y + self.out(attn.permute(0, 2, 3, 1, 4).flatten(-2))
         y = y + self.mlp(self.norm2(y, cond))
         return y

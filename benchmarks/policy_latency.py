@@ -1,0 +1,81 @@
+"""Latency per chunk of the flow-matching policy on this CPU, all in one run.
+
+    python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2]
+
+(a) one sample (K = 1); (b) the TDHD pair (K = 2, one batch, shared prefix cache); (c) the naive
+pair (two full K = 1 passes, prefix recomputed); and the prefix encoder's and the Euler loop's
+shares of (a). Prints b/a and b/c next to the targets (b/a <= 1.25, b/c <= 0.65, b <= 40 ms on
+2 cores). Observations come from a real env reset at the policy's image size.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+
+import torch
+
+from tdhd_rl.envs import make_env
+from tdhd_rl.modules import make_policy
+
+
+def median_ms(fn, repeats: int) -> float:
+    for _ in range(5):  # warm-up
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variant", choices=["pi0", "pi05"], default="pi05")
+    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the config's)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    overrides = {"variant": args.variant}
+    if args.num_steps:
+        overrides["num_steps"] = args.num_steps
+    single = make_policy({**overrides, "num_samples": 1}, seed=0).eval()
+    pair = make_policy({**overrides, "num_samples": 2}, seed=0).eval()
+    pair.load_state_dict(single.state_dict())
+    cfg = single.config
+    env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
+    obs = env.reset()
+    env.close()
+
+    with torch.inference_mode():
+        a = median_ms(lambda: single(obs.clone()), args.repeats)
+        b = median_ms(lambda: pair(obs.clone()), args.repeats)
+        c = median_ms(lambda: (single(obs.clone()), single(obs.clone())), args.repeats)
+        prefix = median_ms(lambda: single.encoder(obs.clone()), args.repeats)
+        cached = single.encoder(obs.clone())
+        euler = median_ms(lambda: single.sampler(cached.clone()), args.repeats)
+
+    n_enc = sum(p.numel() for p in single.encoder.parameters())
+    n_exp = sum(p.numel() for p in single.sampler.parameters())
+    print(f"command: {' '.join([os.path.basename(sys.argv[0]), *(argv if argv is not None else sys.argv[1:])])}")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"model: {cfg.variant}, prefix encoder {n_enc / 1e6:.2f} M params, action expert {n_exp / 1e6:.2f} M params "
+          f"({n_enc / n_exp:.1f}x), {single.encoder.num_prefix_tokens} prefix tokens, H={cfg.horizon}, "
+          f"{cfg.num_steps} Euler steps, views {cfg.image_size[0]}x{cfg.image_size[1]}")
+    print(f"(a) one sample, K=1                 {a:7.2f} ms")
+    print(f"    prefix encoder                  {prefix:7.2f} ms ({prefix / a:.0%} of a)")
+    print(f"    Euler loop (expert x {cfg.num_steps})          {euler:7.2f} ms ({euler / a:.0%} of a)")
+    print(f"(b) TDHD pair, K=2, shared prefix   {b:7.2f} ms   target <= 40 ms: {'OK' if b <= 40 else 'MISSED'}")
+    print(f"(c) naive pair, prefix recomputed   {c:7.2f} ms")
+    print(f"b/a = {b / a:.2f}   target <= 1.25: {'OK' if b / a <= 1.25 else 'MISSED'}")
+    print(f"b/c = {b / c:.2f}   target <= 0.65: {'OK' if b / c <= 0.65 else 'MISSED'}")
+    return {"a": a, "b": b, "c": c, "prefix": prefix, "euler": euler}
+
+
+if __name__ == "__main__":
+    main()
