@@ -218,3 +218,35 @@ def test_gate_after_the_policy_then_unnormalize():
 
 def test_tokenizer_is_the_suites():
     assert make_policy(TINY).tokenizer.vocab == TOKENIZER.vocab
+
+
+def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
+    from torch import nn
+
+    from tdhd_rl.envs.language import InstructionTokenizer
+
+    class FrozenStem(nn.Module):
+        """Stands for a locally stored pretrained encoder: [N, 3, H, W] uint8 -> [N, tokens, width]."""
+
+        def __init__(self):
+            super().__init__()
+            self.proj = nn.Linear(3, 32)
+            self.calls = 0
+
+        def forward(self, images):
+            self.calls += 1
+            pooled = nn.functional.adaptive_avg_pool2d(images.float() / 255, 2).flatten(2).transpose(1, 2)
+            return self.proj(pooled)
+
+    tokenizer = InstructionTokenizer(["grab the suture needle", "cut the tissue"])
+    stem = FrozenStem()
+    policy = make_policy({**TINY, "tokens_per_view": 4}, tokenizer=tokenizer, pretrained_stem=stem, seed=0)
+    obs = observations()
+    obs[keys.INSTRUCTION] = NonTensorStack(*["cut the tissue"] * 3)
+    policy(obs.clone())
+    assert stem.calls == 1
+    path = save_policy(policy, tmp_path / "p.pt")
+    restored = load_policy(path, pretrained_stem=FrozenStem())
+    assert restored.tokenizer.vocab == tokenizer.vocab
+    obs[keys.NOISE_IN] = torch.randn(3, 2, 8, 14)
+    assert torch.equal(restored(obs.clone())[keys.SAMPLES], policy(obs.clone())[keys.SAMPLES])

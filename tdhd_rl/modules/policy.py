@@ -152,7 +152,9 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
     return path
 
 
-def load_policy(path: str | Path) -> FlowMatchingPolicy:
+def load_policy(path: str | Path, *, pretrained_stem: nn.Module | None = None) -> FlowMatchingPolicy:
+    """Rebuild a policy saved by :func:`save_policy`. A policy trained with a pretrained stem
+    needs the same (untrained) stem module passed again; its weights come from the file."""
     payload = torch.load(Path(path), map_location="cpu", weights_only=True)
     if payload.get("format") != "tdhd_rl.policy/1":
         raise ValueError(f"{path}: not a tdhd_rl policy checkpoint (format {payload.get('format')!r}).")
@@ -160,7 +162,7 @@ def load_policy(path: str | Path) -> FlowMatchingPolicy:
     tokenizer = InstructionTokenizer(tok["words"], length=tok["length"])
     policy = make_policy(
         PolicyConfig(**payload["config"]), action_stats=payload["action_stats"],
-        state_stats=payload["state_stats"], tokenizer=tokenizer,
+        state_stats=payload["state_stats"], tokenizer=tokenizer, pretrained_stem=pretrained_stem,
     )
     policy.load_state_dict(payload["state_dict"])
     return policy
