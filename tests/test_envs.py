@@ -7,6 +7,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
+from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -118,22 +119,14 @@ class TestBadActions:
     )
     def test_rejected_and_sim_untouched(self, action, match):
         before = self.sim_state()
-        self.td.set("action", action) if action.shape == (14,) else self.td.set_non_tensor("x", 0)
-        if action.shape != (14,):
-            # a wrongly shaped action cannot even be set on the tensordict; call _step directly
-            with pytest.raises(ValueError, match=match):
-                self.env._step(self.td.clone().update({"action": action}, inplace=False) if False else _td_with(self.td, action))
-        else:
-            with pytest.raises(ValueError, match=match):
+        with pytest.raises(ValueError, match=match):
+            if action.shape == (14,):
+                self.td.set("action", action)
                 self.env.step(self.td)
+            else:  # a wrongly shaped action cannot be set on the env's tensordict: call _step
+                self.env._step(TensorDict({"action": action}, batch_size=[]))
         np.testing.assert_array_equal(before, self.sim_state())
         assert self.env._steps == 0
-
-
-def _td_with(td, action):
-    from tensordict import TensorDict
-
-    return TensorDict({"action": action}, batch_size=[])
 
 
 def test_safety_layer_clamps_and_reports():
