@@ -289,3 +289,16 @@ def test_disturbances_run():
     rollout = rollout_expert(env, 120, render=True)
     assert rollout.shape[0] > 0
     env.close()
+
+
+def test_an_episode_depends_on_its_seed_only():
+    # the same seed after other episodes gives the same trajectory as in a fresh env
+    fresh = make_env("needle_pick", privileged=True, seed=5)
+    a = rollout_expert(fresh, 30)
+    fresh.close()
+    used = make_env("needle_pick", privileged=True, seed=1)
+    rollout_expert(used, used.max_steps)
+    used.set_seed(5)
+    b = rollout_expert(used, 30)
+    used.close()
+    assert torch.equal(a["next", keys.STATE], b["next", keys.STATE])

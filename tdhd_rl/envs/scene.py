@@ -163,16 +163,21 @@ class SurgicalScene:
         with _silence_stdout():
             self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         c = self.client
-        c.setTimeStep(1.0 / self.cfg.physics_hz)
-        c.setGravity(0, 0, -9.81 * SIM_SCALE)
-        c.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1)
+        self._homes: dict[str, list[float]] = {}
         self._build()
         self.camera_jitter = 0.0
         self._jitter_rng = np.random.default_rng(0)
 
     # -- construction ---------------------------------------------------------------------------
     def _build(self) -> None:
+        """(Re)create the world. Every episode rebuilds it from scratch (``resetSimulation``), so
+        an episode depends on its seed only, not on what the world simulated before: Bullet's
+        solver and contact caches survive ``saveState``/``restoreState``."""
         c, cfg, S = self.client, self.cfg, SIM_SCALE
+        c.resetSimulation()
+        c.setTimeStep(1.0 / cfg.physics_hz)
+        c.setGravity(0, 0, -9.81 * SIM_SCALE)
+        c.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1)
         sx, sy, sz = cfg.phantom_size
         col = c.createCollisionShape(p.GEOM_BOX, halfExtents=[S * sx / 2, S * sy / 2, S * sz / 2])
         vis = c.createVisualShape(p.GEOM_BOX, halfExtents=[S * sx / 2, S * sy / 2, S * sz / 2], rgbaColor=[0.93, 0.62, 0.60, 1])
@@ -215,7 +220,9 @@ class SurgicalScene:
                 # stopped by it (Bullet's stiff contact would block closure at mm scale).
                 c.setCollisionFilterPair(body, self.phantom, jaw, -1, 0)
             self.arms[side] = arm
-            arm["home"] = self._solve_home(side)
+            if side not in self._homes:
+                self._homes[side] = self._solve_home(side)
+            arm["home"] = self._homes[side]
         self.grasps: dict[str, dict | None] = {side: None for side in ARMS}
         self.targets: dict[str, dict] = {}
         for side in ARMS:
@@ -283,8 +290,7 @@ class SurgicalScene:
     def reset(self, *, needle_xy: np.ndarray, needle_yaw: float, phantom_xy: np.ndarray) -> None:
         """Arms home with jaws open, phantom and needle placed, no grasps."""
         c, S, cfg = self.client, SIM_SCALE, self.cfg
-        for side in ARMS:
-            self.release(side)
+        self._build()
         c.resetBasePositionAndOrientation(self.phantom, [S * phantom_xy[0], S * phantom_xy[1], S * cfg.surface_z / 2], [0, 0, 0, 1])
         for side, arm in self.arms.items():
             for j, q in zip(arm["arm_joints"], arm["home"]):

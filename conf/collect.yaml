@@ -1,0 +1,14 @@
+# python -m tdhd_rl.collect [episodes_per_task=100] [workers=2] [out_dir=data/needle]
+# Scripted-expert demonstrations, one HDF5 file per successful episode (docs/data.md).
+suite: needle
+tasks: [needle_reach, needle_pick, needle_regrasp]
+episodes_per_task: 100      # successful episodes kept per task (the paper: 100 per subtask)
+train_fraction: 0.8         # the first 80% of episode indices are "train", the rest "test"
+out_dir: data/${suite}
+image_size: [64, 64]        # (height, width) of every camera
+seed: 0                     # episode i of task j, attempt a uses seed + 10000 j + 1000 a + i
+max_attempts: 5             # attempts per episode before giving up on it
+workers: 2                  # parallel processes (spawned)
+hydra:
+  job:
+    chdir: false

@@ -1,0 +1,152 @@
+"""Collect scripted-expert demonstrations to HDF5: ``python -m tdhd_rl.collect``.
+
+Resumable: episodes already on disk are skipped and stray temporary files of a crashed run are
+removed, so re-running the same command completes the set. Parallel across processes, with a
+progress bar. Only successful episodes are kept; attempts are counted in ``collection.json``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import tempfile
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from tdhd_rl import keys
+
+log = logging.getLogger(__name__)
+_ENVS: dict = {}
+
+
+def episode_path(out_dir: Path, task: str, index: int) -> Path:
+    return out_dir / task / f"episode_{index}.hdf5"
+
+
+def episode_seed(cfg, task_index: int, attempt: int, index: int) -> int:
+    return int(cfg["seed"]) + 10_000 * task_index + 1_000 * attempt + index
+
+
+def collect_one(job: tuple) -> dict:
+    """Record episode ``index`` of ``task``: expert attempts until one succeeds (worker side)."""
+    from tdhd_rl.data import episode_from_rollout, write_episode
+    from tdhd_rl.envs import make_env, make_expert
+
+    cfg, task_index, task, index = job
+    torch.set_num_threads(1)
+    env = _ENVS.get(task)
+    if env is None:
+        env = _ENVS[task] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]))
+    expert = make_expert(env)
+    for attempt in range(int(cfg["max_attempts"])):
+        seed = episode_seed(cfg, task_index, attempt, index)
+        env.set_seed(seed)
+        rollout = env.rollout(env.max_steps, expert)
+        if bool(rollout["next", keys.SUCCESS, env.stages[-1]].any()):
+            episode = episode_from_rollout(rollout, env.stages)
+            split = "train" if index < round(cfg["train_fraction"] * cfg["episodes_per_task"]) else "test"
+            write_episode(
+                episode_path(Path(cfg["out_dir"]), task, index),
+                episode,
+                attrs=dict(task=task, suite=cfg["suite"], seed=seed, split=split, episode=index,
+                           instruction=episode["language_instruction"][0], stages=list(env.stages)),
+            )
+            return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
+    return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
+
+
+def plan(cfg) -> list[tuple]:
+    """The jobs still to do (episodes whose file is missing or unreadable)."""
+    from tdhd_rl.data import is_complete
+    from tdhd_rl.envs import TASKS
+
+    out_dir = Path(cfg["out_dir"])
+    jobs = []
+    for task_index, task in enumerate(cfg["tasks"]):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r} in collect.tasks; choose from {sorted(TASKS)}.")
+        folder = out_dir / task
+        if folder.exists():
+            for stray in folder.glob(".episode_*.tmp"):  # left by a crashed run
+                stray.unlink()
+        for index in range(int(cfg["episodes_per_task"])):
+            if not is_complete(episode_path(out_dir, task, index)):
+                jobs.append((cfg, task_index, task, index))
+    return jobs
+
+
+def validate(cfg) -> None:
+    n = cfg["episodes_per_task"]
+    if not isinstance(n, int) or not 1 <= n <= 1000:
+        raise ValueError(f"episodes_per_task must be an integer in [1, 1000], got {n!r}.")
+    if not 0.0 <= cfg["train_fraction"] <= 1.0:
+        raise ValueError(f"train_fraction must be in [0, 1], got {cfg['train_fraction']!r}.")
+    if not isinstance(cfg["workers"], int) or cfg["workers"] < 1:
+        raise ValueError(f"workers must be a positive integer, got {cfg['workers']!r}.")
+    if not isinstance(cfg["max_attempts"], int) or not 1 <= cfg["max_attempts"] <= 10:
+        raise ValueError(f"max_attempts must be an integer in [1, 10], got {cfg['max_attempts']!r}.")
+
+
+def run(cfg) -> dict:
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    validate(cfg)
+    jobs = plan(cfg)
+    out_dir = Path(cfg["out_dir"])
+    results = []
+    if jobs:
+        workers = min(cfg["workers"], len(jobs))
+        bar = tqdm(total=len(jobs), desc=f"collecting into {out_dir}", unit="episode")
+        if workers == 1:
+            for job in jobs:
+                results.append(collect_one(job))
+                bar.update()
+        else:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for result in pool.imap_unordered(collect_one, jobs):
+                    results.append(result)
+                    bar.update()
+        bar.close()
+    summary = _summarize(cfg, results)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=out_dir, delete=False, suffix=".tmp") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(f.name, out_dir / "collection.json")
+    for task, s in summary["tasks"].items():
+        log.info("%s: %d/%d episodes on disk, %d recorded now in %d attempts", task, s["on_disk"], cfg["episodes_per_task"], s["recorded"], s["attempts"])
+    return summary
+
+
+def _summarize(cfg, results) -> dict:
+    from tdhd_rl.data import is_complete
+
+    previous = {}
+    manifest = Path(cfg["out_dir"]) / "collection.json"
+    if manifest.exists():
+        previous = json.loads(manifest.read_text()).get("tasks", {})
+    tasks = {}
+    for task in cfg["tasks"]:
+        mine = [r for r in results if r["task"] == task]
+        before = previous.get(task, {})
+        tasks[task] = {
+            "on_disk": sum(is_complete(episode_path(Path(cfg["out_dir"]), task, i)) for i in range(cfg["episodes_per_task"])),
+            "recorded": before.get("recorded", 0) + sum(r["ok"] for r in mine),
+            "attempts": before.get("attempts", 0) + sum(r["attempts"] for r in mine),
+            "gave_up": sorted(set(before.get("gave_up", [])) | {r["index"] for r in mine if not r["ok"]}),
+        }
+    return {"config": cfg, "tasks": tasks}
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="collect")
+def main(cfg: DictConfig) -> None:
+    summary = run(cfg)
+    for task, s in summary["tasks"].items():
+        print(f"{task}: {s['on_disk']} episodes on disk ({s['recorded']} recorded in {s['attempts']} attempts)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""HDF5 episodes and the collection app: layout, atomicity, resume, corrupt files."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from tdhd_rl import keys
+from tdhd_rl.collect import run
+from tdhd_rl.data import CorruptEpisodeError, episode_from_rollout, is_complete, read_episode, write_episode
+from tdhd_rl.envs import make_env, make_expert
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small_cfg(out_dir, **overrides):
+    cfg = dict(suite="needle", tasks=["needle_reach", "needle_pick"], episodes_per_task=2, train_fraction=0.5,
+               out_dir=str(out_dir), image_size=[16, 16], seed=0, max_attempts=3, workers=1)
+    cfg.update(overrides)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def episode():
+    env = make_env("needle_pick", privileged=True, image_size=(16, 24), seed=0)
+    rollout = env.rollout(env.max_steps, make_expert(env))
+    env.close()
+    return rollout, episode_from_rollout(rollout, ("pick",))
+
+
+def test_aloha_layout_and_round_trip(tmp_path, episode):
+    rollout, ep = episode
+    path = write_episode(tmp_path / "episode_0.hdf5", ep, attrs=dict(task="needle_pick", seed=0, split="train"))
+    T = rollout.shape[0]
+    with h5py.File(path) as f:
+        assert f.attrs["sim"] and f.attrs["task"] == "needle_pick"
+        assert f["observations/images/exterior"].shape == (T, 16, 24, 3)
+        assert f["observations/images/exterior"].dtype == np.uint8
+        assert f["observations/images/exterior"].chunks == (1, 16, 24, 3)
+        assert f["observations/images/exterior"].compression == "gzip"
+        assert f["observations/qpos"].shape == (T, 14) and f["action"].shape == (T, 14)
+        np.testing.assert_allclose(np.diff(f["timestamps"][()]), 1 / 30)
+    td = read_episode(path)
+    assert td.shape == (T,)
+    assert torch.equal(td[keys.camera_key(keys.EXTERIOR)], rollout[keys.camera_key(keys.EXTERIOR)])
+    torch.testing.assert_close(td[keys.ACTION], rollout[keys.ACTION])
+    torch.testing.assert_close(td[keys.STATE], rollout[keys.STATE])
+    assert bool(td["next", keys.SUCCESS, "pick"][-1]) and bool(td["next", keys.DONE][-1])
+    assert td[keys.INSTRUCTION][0] == rollout[keys.INSTRUCTION][0]
+    # qpos: 6 left joints, left jaw, 6 right joints, right jaw
+    torch.testing.assert_close(td[keys.OBSERVATION, "qpos"][:, :6], rollout[keys.JOINT_POS][:, :6])
+
+
+def test_corrupt_and_truncated_files_are_named(tmp_path, episode):
+    path = write_episode(tmp_path / "episode_0.hdf5", episode[1], attrs=dict(task="needle_pick"))
+    data = path.read_bytes()
+    truncated = tmp_path / "episode_1.hdf5"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CorruptEpisodeError, match="episode_1.hdf5"):
+        read_episode(truncated)
+    garbage = tmp_path / "episode_2.hdf5"
+    garbage.write_bytes(b"not hdf5 at all")
+    with pytest.raises(CorruptEpisodeError, match="episode_2.hdf5"):
+        read_episode(garbage)
+    assert not is_complete(truncated) and not is_complete(garbage) and is_complete(path)
+
+
+def test_collect_keeps_successes_with_splits_and_resumes(tmp_path):
+    summary = run(small_cfg(tmp_path))
+    for task in ("needle_reach", "needle_pick"):
+        files = sorted((tmp_path / task).glob("episode_*.hdf5"))
+        assert len(files) == 2
+        splits = [read_episode(f).get_non_tensor("meta")["split"] for f in files]
+        assert splits == ["train", "test"]
+        for f in files:
+            assert bool(read_episode(f)["next", keys.SUCCESS, task.split("_")[1]].any())
+        assert summary["tasks"][task]["on_disk"] == 2 and summary["tasks"][task]["attempts"] >= 2
+    # a second run finds everything done; a deleted file and a stray temporary are redone/removed
+    mtime = (tmp_path / "needle_reach" / "episode_0.hdf5").stat().st_mtime_ns
+    (tmp_path / "needle_pick" / "episode_1.hdf5").unlink()
+    (tmp_path / "needle_pick" / ".episode_1.abc.tmp").write_bytes(b"partial")
+    again = run(small_cfg(tmp_path))
+    assert again["tasks"]["needle_pick"]["on_disk"] == 2
+    assert (tmp_path / "needle_reach" / "episode_0.hdf5").stat().st_mtime_ns == mtime  # untouched
+    assert not list((tmp_path / "needle_pick").glob("*.tmp"))
+    assert json.loads((tmp_path / "collection.json").read_text())["tasks"]["needle_pick"]["on_disk"] == 2
+
+
+def test_same_seed_same_episode(tmp_path):
+    run(small_cfg(tmp_path / "a", tasks=["needle_reach"], episodes_per_task=1))
+    run(small_cfg(tmp_path / "b", tasks=["needle_reach"], episodes_per_task=1))
+    a = read_episode(tmp_path / "a" / "needle_reach" / "episode_0.hdf5")
+    b = read_episode(tmp_path / "b" / "needle_reach" / "episode_0.hdf5")
+    assert torch.equal(a[keys.ACTION], b[keys.ACTION])
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (dict(episodes_per_task=0), "episodes_per_task"),
+    (dict(train_fraction=1.5), "train_fraction"),
+    (dict(tasks=["needle_sew"]), "needle_sew"),
+    (dict(workers=0), "workers"),
+])
+def test_invalid_config_fails_before_any_work(tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        run(small_cfg(tmp_path, **overrides))
+    assert not (tmp_path / "needle_reach").exists()
+
+
+@pytest.mark.slow
+def test_kill_9_leaves_no_corrupt_file_and_rerun_completes(tmp_path):
+    args = [sys.executable, "-m", "tdhd_rl.collect", f"out_dir={tmp_path}", "episodes_per_task=6",
+            "tasks=[needle_reach]", "image_size=[16,16]", "workers=1"]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((tmp_path / "needle_reach").glob("episode_*.hdf5"))) < 2:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    files = list((tmp_path / "needle_reach").glob("episode_*.hdf5"))
+    assert 2 <= len(files) < 6
+    assert all(is_complete(f) for f in files)  # no half-written file under a final name
+    subprocess.run(args, cwd=ROOT, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    files = sorted((tmp_path / "needle_reach").glob("episode_*.hdf5"))
+    assert len(files) == 6 and all(is_complete(f) for f in files)
+    assert not list((tmp_path / "needle_reach").glob("*.tmp"))
