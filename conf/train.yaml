@@ -1,0 +1,26 @@
+# python -m tdhd_rl.train [policy=pi0|pi05] [steps=20000] [data_dir=data/needle]
+# Offline behaviour cloning with the flow-matching loss on HDF5 demonstrations (docs/training.md).
+defaults:
+  - policy: pi0
+  - _self_
+
+data_dir: data/needle
+tasks: [needle_reach, needle_pick, needle_regrasp]
+out_dir: runs/${policy.variant}_needle
+seed: 0
+steps: 20000
+batch_size: 64
+lr: 3.0e-4
+weight_decay: 1.0e-4
+warmup_steps: 200
+ema_decay: 0.999           # the checkpointed policy is the EMA of the weights
+eval_every: 500            # validation loss on the test split (EMA weights)
+ckpt_every: 500            # atomic checkpoints: training state + the policy for evaluation
+log_every: 50
+stride: 1                  # keep every stride-th frame of each episode
+storage: memory            # or a folder for a disk-backed memmap storage
+resume: true               # continue the run in out_dir if it has a checkpoint
+threads: 2
+hydra:
+  job:
+    chdir: false

@@ -1,0 +1,177 @@
+"""Offline behaviour cloning of the flow-matching policy: ``python -m tdhd_rl.train``.
+
+Reads the train split of the HDF5 demonstrations, computes normalization statistics once (they
+go into the checkpoint), trains with AdamW and an EMA of the weights, reports a validation loss
+on the test split, logs with torchrl's CSV logger, writes atomic checkpoints, and resumes the
+same run (same data order, same noise) from its last checkpoint.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from tdhd_rl.data.dataset import EpisodeDataset, episode_files
+from tdhd_rl.envs.language import InstructionTokenizer
+from tdhd_rl.modules import FlowMatchingLoss, compute_stats, make_policy, save_policy
+
+log = logging.getLogger(__name__)
+CHECKPOINT = "checkpoint.pt"
+POLICY = "policy.pt"
+
+
+def validate(cfg: dict) -> None:
+    for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride"):
+        if not isinstance(cfg[name], int) or cfg[name] < 1:
+            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
+    if not 0.0 <= cfg["ema_decay"] < 1.0:
+        raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
+    if not cfg["lr"] > 0:
+        raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
+
+
+def _save_atomic(obj, path: Path) -> None:
+    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".tmp") as f:
+        torch.save(obj, f)
+    os.replace(f.name, path)
+
+
+class Trainer:
+    """The training run of one ``out_dir``; ``run()`` trains until ``steps`` (resuming if asked)."""
+
+    def __init__(self, cfg: dict):
+        validate(cfg)
+        self.cfg = cfg
+        self.out = Path(cfg["out_dir"])
+        self.out.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(int(cfg["threads"]))
+        policy_cfg = dict(cfg["policy"])
+        horizon = int(policy_cfg.get("horizon", 50))
+        self.train_set = EpisodeDataset(episode_files(cfg["data_dir"], cfg["tasks"], "train"), horizon, storage=cfg["storage"], stride=cfg["stride"])
+        test_files = episode_files(cfg["data_dir"], cfg["tasks"], "test")
+        self.test_set = EpisodeDataset(test_files, horizon, stride=cfg["stride"]) if test_files else None
+        texts = self.train_set.instructions + (self.test_set.instructions if self.test_set else [])
+        self.policy = make_policy(
+            policy_cfg,
+            action_stats=compute_stats(self.train_set.actions()),
+            state_stats=compute_stats(self.train_set.states()),
+            tokenizer=InstructionTokenizer(texts),
+            seed=cfg["seed"],
+        )
+        self.ema = copy.deepcopy(self.policy).requires_grad_(False)
+        self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+        self.data_gen = torch.Generator().manual_seed(cfg["seed"])
+        self.loss = FlowMatchingLoss(self.policy, generator=torch.Generator().manual_seed(cfg["seed"] + 1))
+        self.step = 0
+        if cfg["resume"] and (self.out / CHECKPOINT).exists():
+            self._load()
+        self.logger = CSVLogger(exp_name="train", log_dir=str(self.out))
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def _state(self) -> dict:
+        return {
+            "step": self.step,
+            "policy": self.policy.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optim": self.optim.state_dict(),
+            "data_gen": self.data_gen.get_state(),
+            "loss_gen": self.loss.generator.get_state(),
+            "config": OmegaConf.to_yaml(OmegaConf.create(self.cfg)),
+        }
+
+    def save(self) -> None:
+        _save_atomic(self._state(), self.out / CHECKPOINT)
+        save_policy(self.ema, self.out / POLICY, extra={"step": self.step})
+
+    def _load(self) -> None:
+        state = torch.load(self.out / CHECKPOINT, map_location="cpu", weights_only=True)
+        self.policy.load_state_dict(state["policy"])
+        self.ema.load_state_dict(state["ema"])
+        self.optim.load_state_dict(state["optim"])
+        self.data_gen.set_state(state["data_gen"])
+        self.loss.generator.set_state(state["loss_gen"])
+        self.step = int(state["step"])
+        log.info("resumed %s at step %d", self.out, self.step)
+
+    # -- loop ---------------------------------------------------------------------------------
+    def _lr(self) -> float:
+        cfg = self.cfg
+        warm = min(1.0, (self.step + 1) / max(1, cfg["warmup_steps"]))
+        progress = self.step / max(1, cfg["steps"])
+        return cfg["lr"] * warm * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    @torch.no_grad()
+    def _ema_update(self) -> None:
+        d = self.cfg["ema_decay"]
+        for e, p in zip(self.ema.parameters(), self.policy.parameters()):
+            e.lerp_(p, 1 - d)
+        for e, b in zip(self.ema.buffers(), self.policy.buffers()):
+            e.copy_(b)
+
+    @torch.no_grad()
+    def validation_loss(self) -> float | None:
+        if self.test_set is None:
+            return None
+        loss = FlowMatchingLoss(self.ema, generator=torch.Generator().manual_seed(12345))
+        total, count = 0.0, 0
+        for batch in self.test_set.batches(self.cfg["batch_size"]):
+            total += loss(batch)["loss"].item() * batch.shape[0]
+            count += batch.shape[0]
+        return total / count
+
+    def run(self, until: int | None = None) -> dict:
+        """Train to ``cfg["steps"]`` (or stop early at step ``until``, as an interruption would)."""
+        cfg = self.cfg
+        stop = cfg["steps"] if until is None else min(until, cfg["steps"])
+        bar = tqdm(total=cfg["steps"], initial=self.step, desc=f"training {self.out}", unit="step")
+        last = {}
+        while self.step < stop:
+            for group in self.optim.param_groups:
+                group["lr"] = self._lr()
+            batch = self.train_set.sample(cfg["batch_size"], generator=self.data_gen)
+            loss = self.loss(batch)["loss"]
+            self.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), 1.0)
+            self.optim.step()
+            self._ema_update()
+            self.step += 1
+            bar.update()
+            last = {"loss": loss.item(), "grad_norm": float(grad_norm), "lr": self._lr()}
+            if self.step % cfg["log_every"] == 0 or self.step == cfg["steps"]:
+                for k, v in last.items():
+                    self.logger.log_scalar(k, v, step=self.step)
+                bar.set_postfix(loss=f"{last['loss']:.4f}")
+            if self.step % cfg["eval_every"] == 0 or self.step == cfg["steps"]:
+                val = self.validation_loss()
+                if val is not None:
+                    last["val_loss"] = val
+                    self.logger.log_scalar("val_loss", val, step=self.step)
+            if self.step % cfg["ckpt_every"] == 0 or self.step == cfg["steps"]:
+                self.save()
+        bar.close()
+        return {"step": self.step, **last}
+
+
+def run(cfg) -> dict:
+    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    return Trainer(cfg).run()
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="train")
+def main(cfg: DictConfig) -> None:
+    result = run(cfg)
+    print(f"trained to step {result['step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in result.items() if k != "step"))
+
+
+if __name__ == "__main__":
+    main()

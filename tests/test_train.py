@@ -1,0 +1,72 @@
+"""Offline BC training: the loop runs, logs, checkpoints, and resumes to the same result."""
+import pytest
+import torch
+
+from tdhd_rl.collect import run as collect
+from tdhd_rl.data.dataset import EpisodeDataset, episode_files
+from tdhd_rl.modules import load_policy
+from tdhd_rl.train import Trainer
+from tdhd_rl import keys
+
+TINY = dict(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], width=32, expert_width=32, depth=2,
+            heads=2, head_dim=16, horizon=8, num_steps=4, tokens_per_view=4)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    collect(dict(suite="needle", tasks=["needle_reach", "needle_pick"], episodes_per_task=3, train_fraction=0.67,
+                 out_dir=str(root), image_size=[16, 16], seed=0, max_attempts=3, workers=1))
+    return root
+
+
+def cfg(data_dir, out_dir, **overrides):
+    base = dict(policy=TINY, data_dir=str(data_dir), tasks=["needle_reach", "needle_pick"], out_dir=str(out_dir),
+                seed=0, steps=6, batch_size=8, lr=1e-3, weight_decay=1e-4, warmup_steps=2, ema_decay=0.9,
+                eval_every=3, ckpt_every=3, log_every=1, stride=1, storage="memory", resume=True, threads=1)
+    base.update(overrides)
+    return base
+
+
+def test_dataset_chunks_with_padding(data_dir):
+    files = episode_files(data_dir, ["needle_pick"], "train")
+    assert len(files) == 2
+    ds = EpisodeDataset(files, horizon=8)
+    batch = ds.sample(5, generator=torch.Generator().manual_seed(0))
+    assert batch[keys.CHUNK].shape == (5, 8, 14) and batch[keys.ACTION_IS_PAD].shape == (5, 8)
+    assert batch[keys.INSTRUCTION][0] == "grasp the needle with the left instrument and lift it"
+    # the last step of an episode has H - 1 padded steps
+    last = ds.buffer[:][keys.ACTION_IS_PAD].sum(-1).max().item()
+    assert last == 7
+
+
+def test_training_runs_logs_and_checkpoints(data_dir, tmp_path):
+    result = Trainer(cfg(data_dir, tmp_path)).run()
+    assert result["step"] == 6 and "val_loss" in result
+    assert (tmp_path / "checkpoint.pt").exists()
+    policy = load_policy(tmp_path / "policy.pt")
+    assert policy.config.horizon == 8
+    assert list((tmp_path / "train" / "scalars").glob("loss*"))
+
+
+def test_resume_continues_the_same_run(data_dir, tmp_path):
+    straight = Trainer(cfg(data_dir, tmp_path / "a"))
+    straight.run()
+    Trainer(cfg(data_dir, tmp_path / "b")).run(until=3)  # interrupted after its step-3 checkpoint
+    resumed = Trainer(cfg(data_dir, tmp_path / "b"))
+    assert resumed.step == 3
+    resumed.run()
+    for (name, a), (_, b) in zip(straight.policy.state_dict().items(), resumed.policy.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=name)
+
+
+@pytest.mark.parametrize("overrides, match", [(dict(steps=0), "steps"), (dict(ema_decay=1.0), "ema_decay"), (dict(lr=0), "lr")])
+def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        Trainer(cfg(data_dir, tmp_path / "x", **overrides))
+    assert not (tmp_path / "x").exists()
+
+
+def test_missing_data_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="needle_reach"):
+        Trainer(cfg(tmp_path / "nowhere", tmp_path / "out"))
