@@ -162,7 +162,6 @@ class SurgicalScene:
         self.cfg = config or SceneConfig()
         with _silence_stdout():
             self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
-        c = self.client
         self._homes: dict[str, list[float]] = {}
         self._build()
         self.camera_jitter = 0.0
