@@ -44,3 +44,20 @@ def test_demo_fixed_horizon(capsys):
 def test_bad_strategy_value_is_reported():
     with pytest.raises(Exception, match=r"s_min \(30\) must not exceed s_max \(25\)"):
         instantiate(demo_cfg("strategy.s_min=30").strategy)
+
+
+@pytest.mark.parametrize("name, overrides", [("collect", []), ("train", []), ("train", ["policy=pi05"])])
+def test_app_configs_compose_and_validate(name, overrides):
+    from omegaconf import OmegaConf
+
+    from tdhd_rl.collect import validate as validate_collect
+    from tdhd_rl.train import validate as validate_train
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = OmegaConf.to_container(compose(config_name=name, overrides=overrides), resolve=True)
+    (validate_collect if name == "collect" else validate_train)(cfg)
+    if name == "train":
+        from tdhd_rl.modules import PolicyConfig
+
+        PolicyConfig(**cfg["policy"])
+        assert cfg["out_dir"] == f"runs/{cfg['policy']['variant']}_needle"
