@@ -1,0 +1,110 @@
+"""Offline BC data: HDF5 episodes -> per-step samples with H-step chunk targets.
+
+Each sample is the observation at step ``t`` (camera views, state, instruction) with the chunk
+target ``a[t .. t+H-1]`` at ``("vla_action", "chunk")`` and ``"action_is_pad"`` marking the steps
+past the end of the episode, built by torchrl's :class:`~torchrl.envs.transforms.ActionChunkTransform`.
+Samples live in a torchrl ``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (RAM) or
+``LazyMemmapStorage`` (disk) for sampling.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import NonTensorStack, TensorDict
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs.transforms import ActionChunkTransform
+
+from tdhd_rl import keys
+from tdhd_rl.data.hdf5 import read_episode
+
+__all__ = ["INSTRUCTION_ID", "EpisodeDataset", "episode_files"]
+
+INSTRUCTION_ID = ("policy", "instruction_id")  #: int64 index into ``EpisodeDataset.instructions``
+_KEEP = [*(keys.camera_key(c) for c in keys.CAMERAS), keys.STATE, keys.CHUNK, keys.ACTION_IS_PAD]
+
+
+def episode_files(root: str | Path, tasks, split: str | None) -> list[Path]:
+    """The episode files of ``tasks`` under ``root`` whose split attribute is ``split`` (all if None)."""
+    import h5py
+
+    files = []
+    for task in tasks:
+        folder = Path(root) / task
+        if not folder.is_dir():
+            raise FileNotFoundError(f"no episodes for task {task!r}: {folder} does not exist (run tdhd_rl.collect).")
+        for path in sorted(folder.glob("episode_*.hdf5"), key=lambda p: int(p.stem.split("_")[1])):
+            if split is None:
+                files.append(path)
+                continue
+            with h5py.File(path, "r") as f:
+                if f.attrs.get("split") == split:
+                    files.append(path)
+    return files
+
+
+class EpisodeDataset:
+    """All samples of a set of episodes, ready to sample batches from.
+
+    Args:
+        files: episode files (:func:`episode_files`).
+        horizon: chunk length H.
+
+    Keyword Args:
+        storage: ``"memory"`` (``LazyTensorStorage``) or a folder for ``LazyMemmapStorage``.
+        stride: keep every ``stride``-th step of each episode (consecutive 30 Hz frames are
+            nearly identical; DESIGN.md suggests subsampling).
+    """
+
+    def __init__(self, files, horizon: int, *, storage: str | Path = "memory", stride: int = 1):
+        if not files:
+            raise ValueError("EpisodeDataset got no episode files.")
+        chunker = ActionChunkTransform(chunk_size=horizon)
+        self.instructions: list[str] = []
+        parts = []
+        for path in files:
+            ep = read_episode(path)
+            td = chunker(ep.select(keys.ACTION, ("next", keys.DONE)).unsqueeze(0)).squeeze(0)
+            sample = ep.select(*(k for k in _KEEP if k not in (keys.CHUNK, keys.ACTION_IS_PAD)))
+            sample[keys.CHUNK] = td[keys.CHUNK]
+            sample[keys.ACTION_IS_PAD] = td[keys.ACTION_IS_PAD]
+            ids = []
+            for text in ep[keys.INSTRUCTION]:
+                if text not in self.instructions:
+                    self.instructions.append(text)
+                ids.append(self.instructions.index(text))
+            sample[INSTRUCTION_ID] = torch.tensor(ids, dtype=torch.int64)
+            parts.append(sample[::stride])
+        data = torch.cat(parts, 0)
+        self.size = data.shape[0]
+        self.horizon = horizon
+        store = LazyTensorStorage(self.size) if storage == "memory" else LazyMemmapStorage(self.size, scratch_dir=str(storage))
+        self.buffer = TensorDictReplayBuffer(storage=store, sampler=RandomSampler(), batch_size=None)
+        self.buffer.extend(data)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def actions(self) -> torch.Tensor:
+        """Every valid target action, for normalization statistics."""
+        data = self.buffer[:]
+        return data[keys.CHUNK][..., 0, :]
+
+    def states(self) -> torch.Tensor:
+        return self.buffer[:][keys.STATE]
+
+    def with_text(self, batch: TensorDict) -> TensorDict:
+        """Attach the instruction strings the policy reads to a sampled batch."""
+        ids = batch.get(INSTRUCTION_ID).reshape(-1).tolist()
+        batch.set(keys.INSTRUCTION, NonTensorStack(*[self.instructions[i] for i in ids]).reshape(batch.batch_size))
+        return batch
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
+        index = torch.randint(self.size, (batch_size,), generator=generator)
+        return self.with_text(self.buffer[index])
+
+    def batches(self, batch_size: int):
+        """The whole dataset in order, in batches (validation)."""
+        for start in range(0, self.size, batch_size):
+            yield self.with_text(self.buffer[torch.arange(start, min(start + batch_size, self.size))])

@@ -1,0 +1,143 @@
+"""Episodes as ALOHA-compatible HDF5 files, one per episode, written atomically.
+
+Layout (``T`` steps; observation ``t`` precedes action ``t``, as in ALOHA's recorder):
+
+```
+/observations/images/<cam>   (T, H, W, 3) uint8, chunked per frame, gzip
+/observations/qpos           (T, 14) float32: left 6 joints, left jaw, right 6 joints, right jaw
+/observations/depth/exterior (T, H, W) float32 [m]          -- extras of this project below
+/observations/state          (T, 28) float32 (tdhd_rl.envs.STATE_LAYOUT)
+/observations/tcp_pose       (T, 12) float32
+/observations/instrument     (T, 4) float32: the four instrument motor readings
+/observations/stage          (T,) int64
+/action                      (T, 14) float32 (tdhd_rl.envs.ACTION_LAYOUT)
+/timestamps                  (T,) float64 [s], 30 Hz
+/success/<stage>             (T,) bool: the stage's predicate after action t
+/language_instruction        (T,) utf-8 strings
+attrs: sim, task, suite, seed, split, episode, fps, instruction, stages, format
+```
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from tdhd_rl import keys
+
+__all__ = ["FORMAT", "CorruptEpisodeError", "episode_from_rollout", "read_episode", "write_episode", "is_complete"]
+
+FORMAT = "tdhd_rl.episode/1"
+
+
+class CorruptEpisodeError(ValueError):
+    """An episode file that cannot be read (truncated, corrupt, or not this format)."""
+
+
+def _qpos(joint_pos: np.ndarray, instrument: np.ndarray) -> np.ndarray:
+    """ALOHA's qpos: 6 left joints, left gripper, 6 right joints, right gripper."""
+    left_jaw = instrument[:, 0:2].mean(-1, keepdims=True)
+    right_jaw = instrument[:, 2:4].mean(-1, keepdims=True)
+    return np.concatenate([joint_pos[:, :6], left_jaw, joint_pos[:, 6:], right_jaw], axis=-1).astype(np.float32)
+
+
+def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
+    """Arrays of one env rollout ``[T]`` (observation t with action t), ready for writing."""
+    obs = rollout[keys.OBSERVATION]
+    joint_pos = obs["joint_pos"].numpy()
+    instrument = obs["instrument"].numpy()
+    texts = rollout[keys.INSTRUCTION]
+    texts = [texts] * rollout.shape[0] if isinstance(texts, str) else list(texts)
+    return {
+        "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS},
+        "depth": obs["depth", keys.EXTERIOR][:, 0].numpy().astype(np.float32),
+        "qpos": _qpos(joint_pos, instrument),
+        "state": obs["state"].numpy().astype(np.float32),
+        "tcp_pose": obs["tcp_pose"].numpy().astype(np.float32),
+        "instrument": instrument.astype(np.float32),
+        "stage": obs["stage"].numpy().astype(np.int64),
+        "action": rollout[keys.ACTION].numpy().astype(np.float32),
+        "success": {s: rollout["next", keys.SUCCESS, s].reshape(-1).numpy().astype(bool) for s in stages},
+        "language_instruction": texts,
+    }
+
+
+def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 30.0) -> Path:
+    """Write one episode atomically: a temporary file in the same folder, then a rename, so a
+    crash never leaves a partial file under the final name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            T = len(episode["action"])
+            images = f.create_group("observations/images")
+            for cam, frames in episode["images"].items():
+                images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=4)
+            obs = f["observations"]
+            obs.create_dataset("depth/exterior", data=episode["depth"], chunks=(1, *episode["depth"].shape[1:]), compression="gzip", compression_opts=4)
+            for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
+                obs.create_dataset(name, data=episode[name])
+            f.create_dataset("action", data=episode["action"])
+            f.create_dataset("timestamps", data=np.arange(T, dtype=np.float64) / fps)
+            for stage, flags in episode["success"].items():
+                f.create_dataset(f"success/{stage}", data=flags)
+            f.create_dataset("language_instruction", data=episode["language_instruction"], dtype=h5py.string_dtype("utf-8"))
+            for k, v in {**attrs, "sim": True, "fps": fps, "format": FORMAT}.items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def is_complete(path: str | Path) -> bool:
+    """Whether ``path`` is a readable episode file of this format (resuming skips those)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("format") == FORMAT and "action" in f
+    except (OSError, KeyError):
+        return False
+
+
+def read_episode(path: str | Path) -> TensorDict:
+    """One episode as a TensorDict ``[T]`` in torchrl's canonical VLA layout (uint8 C x H x W
+    images), with ``("next", "done")`` True at the last step and the file's attributes under
+    ``"meta"`` (non-tensor). Raises :class:`CorruptEpisodeError` naming the file."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FORMAT:
+                raise CorruptEpisodeError(f"{path}: not a tdhd_rl episode (format {f.attrs.get('format')!r}).")
+            obs = f["observations"]
+            T = f["action"].shape[0]
+            td = TensorDict(batch_size=[T])
+            for cam in obs["images"]:
+                td[keys.camera_key(cam)] = torch.from_numpy(obs["images"][cam][()]).permute(0, 3, 1, 2).contiguous()
+            td[keys.depth_key(keys.EXTERIOR)] = torch.from_numpy(obs["depth/exterior"][()]).unsqueeze(1)
+            for name, key in (("state", keys.STATE), ("tcp_pose", keys.TCP_POSE), ("instrument", keys.INSTRUMENT), ("stage", keys.STAGE)):
+                td[key] = torch.from_numpy(obs[name][()])
+            td[(keys.OBSERVATION, "qpos")] = torch.from_numpy(obs["qpos"][()])
+            td[keys.ACTION] = torch.from_numpy(f["action"][()])
+            td["timestamps"] = torch.from_numpy(f["timestamps"][()])
+            for stage in f["success"]:
+                td[("next", keys.SUCCESS, stage)] = torch.from_numpy(f["success"][stage][()]).unsqueeze(-1)
+            done = torch.zeros(T, 1, dtype=torch.bool)
+            done[-1] = True
+            td[("next", keys.DONE)] = done
+            td[keys.INSTRUCTION] = NonTensorStack(*[s.decode() if isinstance(s, bytes) else s for s in f["language_instruction"][()]])
+            meta = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+    except CorruptEpisodeError:
+        raise
+    except (OSError, KeyError, ValueError) as err:
+        raise CorruptEpisodeError(f"{path}: corrupt or truncated episode file ({err}).") from None
+    td.set_non_tensor("meta", meta)
+    return td
