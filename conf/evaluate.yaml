@@ -1,0 +1,17 @@
+# python -m tdhd_rl.evaluate checkpoint=runs/pi0_needle/policy.pt [strategy=tdhd|fixed_s5..fixed_s25|fixed_smax]
+#   python -m tdhd_rl.evaluate --multirun strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd seed=0,1,2
+# Rollouts of a checkpoint + a horizon strategy through a torchrl Collector; writes episodes.csv,
+# chunks.csv, metrics.json and results.md into out_dir (docs/evaluation.md).
+defaults:
+  - env: needle
+  - strategy: tdhd
+  - _self_
+
+checkpoint: runs/pi0_needle/policy.pt
+episodes: 50                # trials
+num_envs: 2                 # envs stepped in one batch
+parallel: false             # ParallelEnv (processes) instead of SerialEnv
+chunks_per_batch: 8         # collector frames per env per batch
+seed: 1000                  # evaluation seeds, disjoint from the demonstrations' (0 .. 3000)
+threads: 2
+out_dir: ${hydra:runtime.output_dir}

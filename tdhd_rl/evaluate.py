@@ -1,0 +1,153 @@
+"""Evaluate a checkpoint with a horizon strategy: ``python -m tdhd_rl.evaluate``.
+
+Rollouts run through ``torchrl.collectors.Collector`` over a batch of suite envs with the
+strategy and a ``ChunkExecutor`` in the env stack. Every finished episode's stage successes
+(hierarchical), steps and chunks are recorded; the paper's rates with Wilson 95% intervals, the
+mean executed length per stage, and the per-chunk record are written to ``out_dir``.
+"""
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
+from tqdm import tqdm
+
+from tdhd_rl import keys
+from tdhd_rl.envs import make_env
+from tdhd_rl.metrics import hierarchical_rates
+from tdhd_rl.modules import load_policy
+from tdhd_rl.transforms import ChunkExecutor
+
+log = logging.getLogger(__name__)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        f.write(text)
+    os.replace(f.name, path)
+
+
+def validate(cfg: dict) -> None:
+    for name in ("episodes", "num_envs", "chunks_per_batch"):
+        if not isinstance(cfg[name], int) or cfg[name] < 1:
+            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
+    if not Path(cfg["checkpoint"]).exists():
+        raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+
+
+def build(cfg: dict, policy):
+    """The strategy, and the batched suite env with executor + unnormalizer + strategy."""
+    strategy = instantiate(cfg["strategy"])  # validates its arguments before any env exists
+    env_cfg = {k: v for k, v in cfg["env"].items() if k not in ("_target_", "name", "seed")}
+    if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
+        raise ValueError(
+            f"the env renders {tuple(env_cfg['image_size'])} images but the policy expects "
+            f"{tuple(policy.config.image_size)}: set env.image_size."
+        )
+    env_cfg["image_size"] = tuple(policy.config.image_size)
+    makers = [functools.partial(make_env, cfg["env"]["name"], seed=cfg["seed"] + i, **env_cfg) for i in range(cfg["num_envs"])]
+    base = (ParallelEnv if cfg["parallel"] else SerialEnv)(cfg["num_envs"], makers)
+    env = TransformedEnv(
+        base, Compose(ChunkExecutor(horizon=policy.config.horizon), policy.unnormalizer(), strategy)
+    )
+    return strategy, env
+
+
+def evaluate(cfg: dict) -> dict:
+    validate(cfg)
+    torch.set_num_threads(int(cfg["threads"]))
+    policy = load_policy(cfg["checkpoint"]).eval()
+    strategy, env = build(cfg, policy)
+    policy.sampler.num_samples = strategy.num_samples
+    stages = tuple(env.full_observation_spec[keys.SUCCESS].keys())  # in the suite's order
+    n_envs = cfg["num_envs"]
+    collector = Collector(
+        env, policy, frames_per_batch=n_envs * cfg["chunks_per_batch"], total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    episodes, chunks = [], []
+
+    def fresh():
+        return {"success": np.zeros(len(stages), bool), "steps": 0, "chunks": []}
+
+    running = [fresh() for _ in range(n_envs)]
+    bar = tqdm(total=cfg["episodes"], desc=f"evaluating {strategy!r}", unit="episode")
+    with torch.no_grad():
+        for batch in collector:
+            batch = batch.reshape(n_envs, -1)  # [env, chunk] in time order per env
+            for t in range(batch.shape[1]):
+                for e in range(n_envs):
+                    step, run = batch[e, t], running[e]
+                    nxt = step["next"]
+                    run["success"] |= np.array([bool(nxt[keys.SUCCESS, s]) for s in stages])
+                    run["steps"] += int(nxt[keys.EXEC_STEPS])
+                    run["chunks"].append({"env": e, "stage": stages[int(step[keys.STAGE])],
+                                          "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS])})
+                    if bool(nxt[keys.DONE]) and len(episodes) < cfg["episodes"]:
+                        index = len(episodes)
+                        chunks.extend({"episode": index, **c} for c in run["chunks"])
+                        episodes.append({"episode": index, "env": e, **{s: bool(v) for s, v in zip(stages, run["success"])},
+                                         "steps": run["steps"], "chunks": len(run["chunks"])})
+                        running[e] = fresh()
+                        bar.update()
+            if len(episodes) >= cfg["episodes"]:
+                break
+    bar.close()
+    collector.shutdown()
+    return report(cfg, strategy, stages, episodes, chunks)
+
+
+def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]) -> dict:
+    out = Path(cfg["out_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    success = np.array([[ep[s] for s in stages] for ep in episodes], dtype=bool)
+    rates = hierarchical_rates(success, stages)
+    exec_by_stage = {s: [c["exec_len"] for c in chunks if c["stage"] == s] for s in stages}
+    metrics = {
+        "strategy": repr(strategy),
+        "checkpoint": str(cfg["checkpoint"]),
+        "episodes": len(episodes),
+        "rates": {k: {"value": r.value, "successes": r.successes, "trials": r.trials, "ci95": r.interval} for k, r in rates.items()},
+        "mean_exec_len": {s: (float(np.mean(v)) if v else None) for s, v in exec_by_stage.items()},
+        "mean_steps": float(np.mean([ep["steps"] for ep in episodes])) if episodes else None,
+        "replans_per_episode": float(np.mean([ep["chunks"] for ep in episodes])) if episodes else None,
+    }
+    _write_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+    for name, rows in (("episodes.csv", episodes), ("chunks.csv", chunks)):
+        if rows:
+            with tempfile.NamedTemporaryFile("w", dir=out, delete=False, suffix=".tmp", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
+            os.replace(f.name, out / name)
+    header = "| strategy | " + " | ".join(rates) + " | mean exec len |"
+    row = f"| {metrics['strategy']} | " + " | ".join(str(r) for r in rates.values()) + " | " + ", ".join(
+        f"{s} {v:.1f}" for s, v in metrics["mean_exec_len"].items() if v is not None) + " |"
+    _write_atomic(out / "results.md", header + "\n|" + "---|" * (len(rates) + 2) + "\n" + row + "\n")
+    log.info("%s", row)
+    return metrics
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    metrics = evaluate(OmegaConf.to_container(cfg, resolve=True))
+    for k, r in metrics["rates"].items():
+        lo, hi = r["ci95"]
+        print(f"{k:>28}: {100 * r['value']:5.1f}%  [{100 * lo:.1f}, {100 * hi:.1f}]  ({r['successes']}/{r['trials']})")
+    print("mean executed length per stage:", metrics["mean_exec_len"])
+
+
+if __name__ == "__main__":
+    main()

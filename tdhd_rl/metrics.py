@@ -1,0 +1,63 @@
+"""The paper's hierarchical success rates with Wilson intervals.
+
+With stage successes ``S_1 .. S_n`` per trial (in order; e.g. reach, pick, regrasp):
+
+- per-stage rate ``P(S_k)`` counted hierarchically (a stage counts only after the previous ones);
+- ``SR_e2e = P(S_1 and ... and S_n)``;
+- conditional rates ``P(S_k | S_1 and ... and S_{k-1})`` for ``k >= 2`` (the paper's
+  ``SR_Pick|Reach`` and ``SR_Regrasp|Reach&Pick``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Rate", "hierarchical_rates", "wilson_interval"]
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% by default); (0, 1) for no trials."""
+    if trials < 0 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials, got {successes} of {trials}.")
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class Rate:
+    successes: int
+    trials: int
+
+    @property
+    def value(self) -> float:
+        return self.successes / self.trials if self.trials else float("nan")
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.trials)
+
+    def __str__(self) -> str:
+        lo, hi = self.interval
+        return f"{100 * self.value:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={self.trials})"
+
+
+def hierarchical_rates(success: np.ndarray, stages: tuple[str, ...]) -> dict[str, Rate]:
+    """Rates from a ``[trials, stages]`` bool array of each trial's stage successes."""
+    success = np.asarray(success, dtype=bool)
+    if success.ndim != 2 or success.shape[1] != len(stages):
+        raise ValueError(f"success must be [trials, {len(stages)}], got {success.shape}.")
+    reached = np.cumprod(success, axis=1).astype(bool)  # S_1 and ... and S_k
+    n = success.shape[0]
+    out = {stage: Rate(int(reached[:, k].sum()), n) for k, stage in enumerate(stages)}
+    out["e2e"] = Rate(int(reached[:, -1].sum()), n)
+    for k in range(1, len(stages)):
+        given = reached[:, k - 1]
+        out[f"{stages[k]}|{'&'.join(stages[:k])}"] = Rate(int(reached[given, k].sum()), int(given.sum()))
+    return out
