@@ -90,3 +90,28 @@ def test_invalid_strategy_fails_before_any_env(tiny_checkpoint, tmp_path):
         evaluate(cfg)
     with pytest.raises(FileNotFoundError, match="nowhere.pt"):
         evaluate({**cfg, "checkpoint": str(tmp_path / "nowhere.pt")})
+
+
+def test_summarize_merges_runs(tiny_checkpoint, tmp_path):
+    from tdhd_rl.evaluate import evaluate
+    from tdhd_rl.summarize import summarize
+
+    for strategy in ("fixed_s5", "fixed_s10"):
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path / strategy, strategy, episodes=2))
+    table = summarize(tmp_path)
+    assert table.count("FixedHorizon(s=") == 2 and "| reach | e2e |" in table
+    with pytest.raises(FileNotFoundError, match="no metrics.json"):
+        summarize(tmp_path / "empty")
+
+
+@pytest.mark.parametrize("name", ["ablation", "table1"])
+def test_experiment_configs_compose(name):
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
+    assert cfg.env.name == "needle" and cfg.episodes == 50
+    assert "tdhd" in cfg.hydra.sweeper.params.strategy
