@@ -115,3 +115,19 @@ def test_experiment_configs_compose(name):
         cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
     assert cfg.env.name == "needle" and cfg.episodes == 50
     assert "tdhd" in cfg.hydra.sweeper.params.strategy
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_multirun_cli_and_summarize(tiny_checkpoint, tmp_path, launcher):
+    import subprocess
+    import sys
+
+    args = [sys.executable, "-m", "tdhd_rl.evaluate", "--multirun", f"hydra/launcher={launcher}",
+            "strategy=fixed_s5,fixed_s10", f"checkpoint={tiny_checkpoint}", "env=needle_reach",
+            "env.image_size=[16,16]", "env.max_steps=30", "episodes=2", "chunks_per_batch=2", "threads=1",
+            f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    subprocess.run(args, check=True, cwd=tmp_path, capture_output=True)
+    out = subprocess.run([sys.executable, "-m", "tdhd_rl.summarize", str(tmp_path / "sweep")], check=True,
+                         capture_output=True, text=True).stdout
+    assert "FixedHorizon(s=5" in out and "FixedHorizon(s=10" in out
