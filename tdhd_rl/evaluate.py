@@ -94,7 +94,8 @@ def evaluate(cfg: dict) -> dict:
                     run["success"] |= np.array([bool(nxt[keys.SUCCESS, s]) for s in stages])
                     run["steps"] += int(nxt[keys.EXEC_STEPS])
                     run["chunks"].append({"env": e, "stage": stages[int(step[keys.STAGE])],
-                                          "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS])})
+                                          "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS]),
+                                          "divergence": nxt[keys.EXEC_DIVERGENCE].numpy()})
                     if bool(nxt[keys.DONE]) and len(episodes) < cfg["episodes"]:
                         index = len(episodes)
                         chunks.extend({"episode": index, **c} for c in run["chunks"])
@@ -109,9 +110,42 @@ def evaluate(cfg: dict) -> dict:
     return report(cfg, strategy, stages, episodes, chunks)
 
 
+def plot(out: Path, stages, chunks: list[dict]) -> None:
+    """exec_len histograms per stage and mean divergence curves per stage (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for stage in stages:
+        lens = [c["exec_len"] for c in chunks if c["stage"] == stage]
+        if lens:
+            axes[0].hist(lens, bins=range(1, max(lens) + 2), alpha=0.6, label=f"{stage} (mean {np.mean(lens):.1f})")
+        div = np.array([c["divergence"] for c in chunks if c["stage"] == stage])
+        if len(div) and np.isfinite(div).any():
+            axes[1].plot(np.nanmean(div, axis=0), label=stage)
+    axes[0].set(title="executed length per chunk", xlabel="exec_len (steps)", ylabel="chunks")
+    axes[1].set(title="mean divergence between the K samples", xlabel="chunk step i", ylabel="delta_i", yscale="log")
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
+    fig.tight_layout()
+    with tempfile.NamedTemporaryFile(dir=out, delete=False, suffix=".png") as f:
+        fig.savefig(f, format="png", dpi=110)
+    os.replace(f.name, out / "exec_len_divergence.png")
+    plt.close(fig)
+
+
 def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]) -> dict:
     out = Path(cfg["out_dir"])
     out.mkdir(parents=True, exist_ok=True)
+    if chunks:
+        with tempfile.NamedTemporaryFile(dir=out, delete=False, suffix=".npy") as f:
+            np.save(f, np.stack([c["divergence"] for c in chunks]))  # [chunks, H], the rows of chunks.csv
+        os.replace(f.name, out / "divergence.npy")
+        plot(out, stages, chunks)
+        chunks = [{k: v for k, v in c.items() if k != "divergence"} for c in chunks]
     success = np.array([[ep[s] for s in stages] for ep in episodes], dtype=bool)
     rates = hierarchical_rates(success, stages)
     exec_by_stage = {s: [c["exec_len"] for c in chunks if c["stage"] == s] for s in stages}

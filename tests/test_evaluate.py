@@ -80,6 +80,8 @@ def test_evaluate_app_writes_the_tables(tiny_checkpoint, tmp_path, strategy):
     if strategy == "fixed_s5":
         assert set(lens) == {5}
     assert "| strategy |" in (tmp_path / "results.md").read_text()
+    assert (tmp_path / "exec_len_divergence.png").stat().st_size > 1000
+    assert np.load(tmp_path / "divergence.npy").shape == (len(lens), 12)
 
 
 def test_invalid_strategy_fails_before_any_env(tiny_checkpoint, tmp_path):
