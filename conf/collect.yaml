@@ -9,6 +9,8 @@ image_size: [64, 64]        # (height, width) of every camera
 seed: 0                     # episode i of task j, attempt a uses seed + 10000 j + 1000 a + i
 max_attempts: 5             # attempts per episode before giving up on it
 workers: 2                  # parallel processes (spawned)
+export_lerobot: null        # a folder: also export each split as a torchrl LeRobot cache
+                            # <folder>/tdhd_rl_<suite>_<split> (LeRobotExperienceReplay, download=False)
 hydra:
   job:
     chdir: false

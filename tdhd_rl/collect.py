@@ -116,6 +116,15 @@ def run(cfg) -> dict:
     with tempfile.NamedTemporaryFile("w", dir=out_dir, delete=False, suffix=".tmp") as f:
         json.dump(summary, f, indent=2)
     os.replace(f.name, out_dir / "collection.json")
+    if cfg.get("export_lerobot"):
+        from tdhd_rl.data.dataset import episode_files
+        from tdhd_rl.data.lerobot import export_lerobot
+
+        for split in ("train", "test"):
+            files = episode_files(out_dir, cfg["tasks"], split)
+            if files:
+                folder = export_lerobot(files, cfg["export_lerobot"], repo_id=f"tdhd_rl/{cfg['suite']}_{split}")
+                log.info("exported %d %s episodes to %s", len(files), split, folder)
     for task, s in summary["tasks"].items():
         log.info("%s: %d/%d episodes on disk, %d recorded now in %d attempts", task, s["on_disk"], cfg["episodes_per_task"], s["recorded"], s["attempts"])
     return summary

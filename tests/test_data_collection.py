@@ -93,6 +93,17 @@ def test_collect_keeps_successes_with_splits_and_resumes(tmp_path):
     assert json.loads((tmp_path / "collection.json").read_text())["tasks"]["needle_pick"]["on_disk"] == 2
 
 
+def test_collect_exports_lerobot(tmp_path):
+    from torchrl.data.datasets.lerobot import LeRobotExperienceReplay
+
+    run(small_cfg(tmp_path / "demos", tasks=["needle_reach"], export_lerobot=str(tmp_path / "lerobot")))
+    train = LeRobotExperienceReplay("tdhd_rl/needle_train", root=tmp_path / "lerobot", download=False)
+    test = LeRobotExperienceReplay("tdhd_rl/needle_test", root=tmp_path / "lerobot", download=False)
+    frames = [read_episode(p).shape[0] for p in sorted((tmp_path / "demos" / "needle_reach").glob("*.hdf5"))]
+    assert len(train) + len(test) == sum(frames)
+    assert train[:]["language_instruction"][0] == "move the left instrument to the needle midpoint"
+
+
 def test_same_seed_same_episode(tmp_path):
     run(small_cfg(tmp_path / "a", tasks=["needle_reach"], episodes_per_task=1))
     run(small_cfg(tmp_path / "b", tasks=["needle_reach"], episodes_per_task=1))

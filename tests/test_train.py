@@ -70,3 +70,25 @@ def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
 def test_missing_data_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="needle_reach"):
         Trainer(cfg(tmp_path / "nowhere", tmp_path / "out"))
+
+
+def test_lerobot_round_trip(data_dir, tmp_path):
+    from torchrl.data.datasets.lerobot import LeRobotExperienceReplay
+
+    from tdhd_rl.data.lerobot import episodes_from_lerobot, export_lerobot, to_lerobot_replay
+
+    files = episode_files(data_dir, ["needle_pick"], "train")
+    ours = EpisodeDataset(files, horizon=8)
+    # our demos as a LeRobot-format torchrl replay buffer (what other pipelines train on)
+    replay = to_lerobot_replay(files)
+    assert replay[:]["observation", "image", "exterior"].dtype == torch.uint8
+    # ...exported to torchrl's on-disk LeRobot cache and read back by torchrl itself
+    folder = export_lerobot(files, tmp_path / "lerobot", repo_id="tdhd_rl/needle_pick")
+    loaded = LeRobotExperienceReplay("tdhd_rl/needle_pick", root=tmp_path / "lerobot", download=False)
+    assert folder.exists() and len(loaded) == len(ours)
+    # ...and back into our loader: the same samples
+    theirs = EpisodeDataset.from_episodes(episodes_from_lerobot(loaded), horizon=8)
+    a, b = ours.buffer[:], theirs.buffer[:]
+    assert torch.equal(a[keys.CHUNK], b[keys.CHUNK]) and torch.equal(a[keys.ACTION_IS_PAD], b[keys.ACTION_IS_PAD])
+    assert torch.equal(a[keys.camera_key("left_wrist")], b[keys.camera_key("left_wrist")])
+    assert theirs.instructions == ours.instructions

@@ -60,11 +60,22 @@ class EpisodeDataset:
     def __init__(self, files, horizon: int, *, storage: str | Path = "memory", stride: int = 1):
         if not files:
             raise ValueError("EpisodeDataset got no episode files.")
+        self._build([read_episode(path) for path in files], horizon, storage, stride)
+
+    @classmethod
+    def from_episodes(cls, episodes, horizon: int, *, storage: str | Path = "memory", stride: int = 1) -> EpisodeDataset:
+        """From episode TensorDicts ``[T]`` (e.g. :func:`tdhd_rl.data.lerobot.episodes_from_lerobot`)."""
+        if not episodes:
+            raise ValueError("EpisodeDataset got no episodes.")
+        self = cls.__new__(cls)
+        self._build(list(episodes), horizon, storage, stride)
+        return self
+
+    def _build(self, episodes, horizon, storage, stride) -> None:
         chunker = ActionChunkTransform(chunk_size=horizon)
         self.instructions: list[str] = []
         parts = []
-        for path in files:
-            ep = read_episode(path)
+        for ep in episodes:
             td = chunker(ep.select(keys.ACTION, ("next", keys.DONE)).unsqueeze(0)).squeeze(0)
             sample = ep.select(*(k for k in _KEEP if k not in (keys.CHUNK, keys.ACTION_IS_PAD)))
             sample[keys.CHUNK] = td[keys.CHUNK]
