@@ -3,7 +3,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from tdhd_rl.metrics import hierarchical_rates, wilson_interval
 
