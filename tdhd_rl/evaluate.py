@@ -83,6 +83,10 @@ def evaluate(cfg: dict) -> dict:
         return {"success": np.zeros(len(stages), bool), "steps": 0, "chunks": []}
 
     running = [fresh() for _ in range(n_envs)]
+    # each env contributes its first episodes up to a fixed quota: taking the first N episodes to
+    # end, whichever env they come from, would over-represent short episodes
+    quota = [cfg["episodes"] // n_envs + (1 if e < cfg["episodes"] % n_envs else 0) for e in range(n_envs)]
+    done_per_env = [0] * n_envs
     bar = tqdm(total=cfg["episodes"], desc=f"evaluating {strategy!r}", unit="episode")
     with torch.no_grad():
         for batch in collector:
@@ -96,13 +100,15 @@ def evaluate(cfg: dict) -> dict:
                     run["chunks"].append({"env": e, "stage": stages[int(step[keys.STAGE])],
                                           "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS]),
                                           "divergence": nxt[keys.EXEC_DIVERGENCE].numpy()})
-                    if bool(nxt[keys.DONE]) and len(episodes) < cfg["episodes"]:
-                        index = len(episodes)
-                        chunks.extend({"episode": index, **c} for c in run["chunks"])
-                        episodes.append({"episode": index, "env": e, **{s: bool(v) for s, v in zip(stages, run["success"])},
-                                         "steps": run["steps"], "chunks": len(run["chunks"])})
+                    if bool(nxt[keys.DONE]):
+                        if done_per_env[e] < quota[e]:
+                            done_per_env[e] += 1
+                            index = len(episodes)
+                            chunks.extend({"episode": index, **c} for c in run["chunks"])
+                            episodes.append({"episode": index, "env": e, **{s: bool(v) for s, v in zip(stages, run["success"])},
+                                             "steps": run["steps"], "chunks": len(run["chunks"])})
+                            bar.update()
                         running[e] = fresh()
-                        bar.update()
             if len(episodes) >= cfg["episodes"]:
                 break
     bar.close()

@@ -132,3 +132,13 @@ def test_multirun_cli_and_summarize(tiny_checkpoint, tmp_path, launcher):
     out = subprocess.run([sys.executable, "-m", "tdhd_rl.summarize", str(tmp_path / "sweep")], check=True,
                          capture_output=True, text=True).stdout
     assert "FixedHorizon(s=5" in out and "FixedHorizon(s=10" in out
+
+
+def test_each_env_contributes_its_quota(tiny_checkpoint, tmp_path):
+    import csv
+
+    from tdhd_rl.evaluate import evaluate
+
+    evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", episodes=5, num_envs=2))
+    envs = [int(r["env"]) for r in csv.DictReader((tmp_path / "episodes.csv").open())]
+    assert sorted(envs) == [0, 0, 0, 1, 1]
