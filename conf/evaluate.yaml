@@ -13,5 +13,7 @@ num_envs: 2                 # envs stepped in one batch
 parallel: false             # ParallelEnv (processes) instead of SerialEnv
 chunks_per_batch: 8         # collector frames per env per batch
 seed: 1000                  # evaluation seeds, disjoint from the demonstrations' (0 .. 3000)
+hold_steps: 1               # inference latency: the arm holds its last command this many control
+                            # steps per replan (1 step = 33 ms >= the 18 ms K=2 chunk on 2 cores)
 threads: 2
 out_dir: ${hydra:runtime.output_dir}

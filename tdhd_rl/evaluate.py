@@ -60,7 +60,8 @@ def build(cfg: dict, policy):
     makers = [functools.partial(make_env, cfg["env"]["name"], seed=cfg["seed"] + i, **env_cfg) for i in range(cfg["num_envs"])]
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(cfg["num_envs"], makers)
     env = TransformedEnv(
-        base, Compose(ChunkExecutor(horizon=policy.config.horizon), policy.unnormalizer(), strategy)
+        base,
+        Compose(ChunkExecutor(horizon=policy.config.horizon, hold_steps=cfg["hold_steps"]), policy.unnormalizer(), strategy),
     )
     return strategy, env
 

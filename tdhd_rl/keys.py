@@ -33,6 +33,7 @@ __all__ = [
     "DONE",
     "EXEC",
     "EXEC_DIVERGENCE",
+    "EXEC_HELD",
     "EXEC_LEN",
     "EXEC_REQUESTED",
     "EXEC_STEPS",
@@ -112,7 +113,8 @@ SAFETY = "safety"  #: ("safety", <flag>) bool: a command was clamped by the safe
 #: episode ends; the chunk executor sets it True on each env's last requested step only.
 RENDER = "render_observation"
 EXEC = "exec"  #: root of what the execution layer reports on every outer (chunk) step
-EXEC_STEPS = (EXEC, "steps")  #: int64 [*B]: base-env steps actually executed this chunk
+EXEC_STEPS = (EXEC, "steps")  #: int64 [*B]: base-env steps executed this chunk (holds included)
+EXEC_HELD = (EXEC, "held")  #: int64 [*B]: of which the arm held its last command (inference latency)
 EXEC_REQUESTED = (EXEC, "exec_len")  #: int64 [*B]: the length a strategy asked for
 EXEC_DIVERGENCE = (EXEC, "divergence")  #: float [*B, H]: the divergence the strategy measured
 EXEC_TRACE = (EXEC, "trace")  #: per-step trace [*B, H, ...]: action, reward, valid, success

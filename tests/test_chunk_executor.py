@@ -341,3 +341,29 @@ def test_render_counts_inside_serial_env():
     assert [e.render_count.item() for e in env.base_env._envs] == [2, 2]
     assert [e._steps.item() for e in env.base_env._envs] == [4, 9]
     env.close()
+
+
+def test_hold_steps_model_inference_latency():
+    base = mock(batch_size=[2], max_steps=1000, success_tol=1e-4)
+    env = TransformedEnv(base, ChunkExecutor(horizon=H, hold_steps=3, trace=True))
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    first = random_chunk([2], seed=1, scale=0.2)
+    td[keys.CHUNK], td[keys.EXEC_LEN] = first, torch.tensor([4, 6])
+    td = env.step(td)
+    out = td["next"]
+    assert out[keys.EXEC_STEPS].tolist() == [7, 9] and out[keys.EXEC_HELD].tolist() == [3, 3]
+    assert base._steps.tolist() == [7, 9]
+    trace = out[keys.EXEC_TRACE, "action"]
+    # the first chunk of an episode holds its own first action
+    torch.testing.assert_close(trace[:, :3], first[:, :1].expand(2, 3, 14))
+    torch.testing.assert_close(trace[0, 3:7], first[0, :4])
+    # the next chunk holds the last command actually sent: a[3] for env 0, a[5] for env 1
+    td = env.step_mdp(td)
+    second = random_chunk([2], seed=2, scale=0.2)
+    td[keys.CHUNK], td[keys.EXEC_LEN] = second, torch.tensor([2, 2])
+    trace = env.step(td)["next", keys.EXEC_TRACE, "action"]
+    torch.testing.assert_close(trace[0, :3], first[0, 3].expand(3, 14))
+    torch.testing.assert_close(trace[1, :3], first[1, 5].expand(3, 14))
+    with pytest.raises(ValueError, match="hold_steps must be >= 0, got -1"):
+        ChunkExecutor(horizon=H, hold_steps=-1)

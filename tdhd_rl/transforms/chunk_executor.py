@@ -49,6 +49,11 @@ class ChunkExecutor(Transform):
         horizon (int): chunk length H, so that the specs are static (``check_env_specs``).
 
     Keyword Args:
+        hold_steps (int): inference latency, in control steps: at every chunk boundary the arm
+            holds its last command this many steps before the new chunk starts (the first chunk
+            of an episode holds its own first action), as a real arm waits for the policy.
+            ``("exec", "steps")`` counts them (task time), ``("exec", "held")`` reports them.
+            Defaults to 0.
         trace (bool): keep the per-step trace. Defaults to False.
         success_keys (list of NestedKey, optional): success entries to OR over the executed
             steps. Defaults to every boolean observation leaf under ``"success"``.
@@ -70,6 +75,7 @@ class ChunkExecutor(Transform):
         self,
         horizon: int,
         *,
+        hold_steps: int = 0,
         trace: bool = False,
         success_keys: list[NestedKey] | None = None,
         action_key: NestedKey = keys.ACTION,
@@ -77,8 +83,13 @@ class ChunkExecutor(Transform):
         exec_len_key: NestedKey = keys.EXEC_LEN,
     ):
         horizon = check_int("horizon", horizon, minimum=1)
+        hold_steps = check_int("hold_steps", hold_steps, minimum=0)
         super().__init__()
         self.horizon = horizon
+        self.hold_steps = hold_steps
+        self._last_action: torch.Tensor | None = None  # per env: the last command sent
+        self._has_last: torch.Tensor | None = None
+        self._sequence: torch.Tensor | None = None  # the actions of the chunk being executed
         self.trace = bool(trace)
         self._success_keys = None if success_keys is None else list(success_keys)
         self.action_key = action_key
@@ -185,7 +196,7 @@ class ChunkExecutor(Transform):
         }
         state = {"reward": reward, "success": success, "steps": torch.zeros(batch, dtype=torch.int64, device=device)}
         if self.trace:
-            H = self.horizon
+            H = self.horizon + self.hold_steps
             state["trace"] = {
                 "action": torch.zeros(*batch, H, chunk[..., 0, :].reshape(*batch, -1).shape[-1], dtype=chunk.dtype, device=device),
                 "valid": torch.zeros(*batch, H, dtype=torch.bool, device=device),
@@ -204,6 +215,7 @@ class ChunkExecutor(Transform):
         for key, value in st["success"].items():
             out.set(key, value.reshape(self.parent.full_observation_spec[key].shape))
         out.set(keys.EXEC_STEPS, st["steps"])
+        out.set(keys.EXEC_HELD, st["steps"].clamp(max=self.hold_steps))
         if self.trace:
             tr = st["trace"]
             out.set((*keys.EXEC_TRACE, "action"), tr["action"])
@@ -231,6 +243,8 @@ class ChunkExecutor(Transform):
                 f"and ParallelEnv is); got {type(parent.base_env).__name__} with batch_locked=False."
             )
         chunk, exec_len = self._read_chunk(tensordict)
+        if self.hold_steps:
+            chunk, exec_len = self._with_hold(chunk, exec_len)
         self._init_state(chunk)
         render = self._honours_render()
         # Envs already done when the chunk arrives execute nothing.
@@ -250,22 +264,51 @@ class ChunkExecutor(Transform):
         mask = active & (index < exec_len)
         td = self._write_step(td, chunk, exec_len, index, mask, render)
         self._final = (index, mask, chunk[..., index, :])
+        self._sequence = chunk
         if not bool(mask.any()):
             # TransformedEnv skips the outer step (and this transform's _step) and copies the
             # root entries into "next": put what this chunk reports there.
             td.update(self._outputs())
+            self._remember_last_action()
         return td
+
+    def _with_hold(self, chunk: torch.Tensor, exec_len: torch.Tensor):
+        """Prefix each env's chunk with ``hold_steps`` copies of its last command."""
+        batch = self.parent.batch_size
+        first = chunk[..., 0, :]
+        if self._last_action is None or self._last_action.shape != first.shape:
+            self._last_action = first.clone()
+            self._has_last = torch.zeros(batch, dtype=torch.bool, device=chunk.device)
+        hold = torch.where(self._has_last.reshape(*batch, *([1] * (first.ndim - len(batch)))), self._last_action, first)
+        held = hold.unsqueeze(-2).expand(*hold.shape[:-1], self.hold_steps, hold.shape[-1])
+        return torch.cat([held, chunk], dim=-2), exec_len + self.hold_steps
+
+    def _remember_last_action(self) -> None:
+        if not self.hold_steps:
+            return
+        steps = self._state["steps"]
+        index = (steps - 1).clamp(min=0)
+        seq = self._sequence
+        gathered = seq.gather(-2, index.reshape(*index.shape, 1, 1).expand(*index.shape, 1, seq.shape[-1])).squeeze(-2)
+        self._last_action = torch.where((steps > 0).reshape(*steps.shape, 1), gathered, self._last_action)
+        self._has_last = self._has_last | (steps > 0)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         index, mask, action = self._final
         next_tensordict.pop(keys.RENDER, None)
         self._record(next_tensordict, index, mask, action)
         next_tensordict.update(self._outputs())
-        self._state = self._final = None
+        self._remember_last_action()
+        self._state = self._final = self._sequence = None
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         tensordict_reset.pop(keys.RENDER, None)
+        if self._has_last is not None:  # a new episode has no last command to hold
+            reset = None if tensordict is None else tensordict.get("_reset", None)
+            self._has_last = (
+                torch.zeros_like(self._has_last) if reset is None else self._has_last & ~reset.reshape(self._has_last.shape)
+            )
         # No chunk has run yet: report zeros, so reset and step outputs share their keys.
         empty = Composite(shape=tensordict_reset.batch_size, device=tensordict_reset.device)
         return tensordict_reset.update(self.transform_observation_spec(empty).zero())
@@ -298,10 +341,12 @@ class ChunkExecutor(Transform):
             del observation_spec[keys.RENDER]
         batch = observation_spec.shape
         device = observation_spec.device
-        observation_spec[keys.EXEC_STEPS] = Bounded(0, self.horizon, shape=batch, dtype=torch.int64, device=device)
+        total = self.horizon + self.hold_steps
+        observation_spec[keys.EXEC_STEPS] = Bounded(0, total, shape=batch, dtype=torch.int64, device=device)
+        observation_spec[keys.EXEC_HELD] = Bounded(0, self.hold_steps, shape=batch, dtype=torch.int64, device=device)
         if self.trace:
             parent = self.parent
-            H = self.horizon
+            H = self.horizon + self.hold_steps
             action = parent.full_action_spec[self.action_key]
             adim = action.shape[len(batch):].numel()
             observation_spec[(*keys.EXEC_TRACE, "action")] = Unbounded(shape=(*batch, H, adim), dtype=action.dtype, device=device)
