@@ -41,6 +41,7 @@ __all__ = [
     "EXTERIOR",
     "IMAGE",
     "INSTRUCTION",
+    "INSTRUCTION_TOKENS",
     "INSTRUMENT",
     "JOINT_POS",
     "LEFT_WRIST",
@@ -97,6 +98,8 @@ JOINT_POS = (OBSERVATION_KEY, "joint_pos")  #: [12] joint positions, left arm th
 TCP_POSE = (OBSERVATION_KEY, "tcp_pose")  #: [12] per arm position (3) + rotation vector (3)
 INSTRUMENT = (OBSERVATION_KEY, "instrument")  #: [4] the four instrument motor readings
 STAGE = (OBSERVATION_KEY, "stage")  #: int64 index of the current suite stage
+#: int64 [16] word ids of the instruction (tdhd_rl.envs.language.TOKENIZER; 0 pads)
+INSTRUCTION_TOKENS = (OBSERVATION_KEY, "instruction_tokens")
 PRIVILEGED = "privileged"  #: simulator-only state for experts and success checks
 
 # -- env outputs ------------------------------------------------------------------------------

@@ -76,7 +76,7 @@ def test_observation_layout():
     assert depth.shape == (1, 32, 48) and 0.05 < depth.min() < depth.max() < 2.0  # metres
     torch.testing.assert_close(td[keys.STATE], torch.cat([td[k] for k, _ in STATE_LAYOUT], -1))
     assert td[keys.INSTRUCTION] == "move the left instrument to the needle midpoint"
-    assert torch.equal(td[keys.OBSERVATION, "instruction_tokens"], torch.from_numpy(TOKENIZER.encode(td[keys.INSTRUCTION])))
+    assert torch.equal(td[keys.INSTRUCTION_TOKENS], torch.from_numpy(TOKENIZER.encode(td[keys.INSTRUCTION])))
     assert keys.PRIVILEGED not in td.keys()  # only when asked for
     env.close()
 

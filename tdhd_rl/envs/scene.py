@@ -498,7 +498,7 @@ class SurgicalScene:
         com = n_pos + quat_rotate(n_quat, [2 * cfg.needle.radius / math.pi, 0.0, 0.0])
         axis = quat_rotate(tcp_quat, [1.0, 0.0, 0.0])
         torque = float(np.dot(np.cross(com - tcp_pos, [0.0, 0.0, -9.81 * cfg.needle.mass]), axis))
-        capacity = cfg.grip_torque * math.cos(g["misalignment"]) + g.get("extra_grip", 0.0)
+        capacity = cfg.grip_torque * math.cos(g["misalignment"])
         excess = abs(torque) - capacity
         if excess <= 0 and not g.get("slip", 0.0):
             return

@@ -32,7 +32,6 @@ ACTION_LAYOUT = (
 #: (per arm position [m] and rotation vector relative to tool-down [rad]); the four instrument
 #: motor readings (jaw1, jaw2 angle [rad], left then right).
 STATE_LAYOUT = ((keys.JOINT_POS, 12), (keys.TCP_POSE, 12), (keys.INSTRUMENT, 4))
-INSTRUCTION_TOKENS = (keys.OBSERVATION, "instruction_tokens")
 SAFETY_FLAGS = ("workspace", "velocity", "jaw")
 
 
@@ -155,7 +154,6 @@ class SurgicalEnv(EnvBase):
     # -- privileged state -----------------------------------------------------------------------
     def _privileged(self) -> dict[str, np.ndarray]:
         scene = self.scene
-        frame = needle_frame(scene) if self._reference is not None else None
         out = {}
         for side in ARMS:
             pos, quat = scene.tcp_pose(side)
@@ -172,7 +170,7 @@ class SurgicalEnv(EnvBase):
         out["style"] = self._style.astype(np.float32)
         out["surface_z"] = np.array([scene.cfg.surface_z])
         out["needle_pos"], out["needle_quat"] = scene.needle_pose()
-        out["midpoint"] = scene.needle_point(0.0)[0] if frame is None else frame["midpoint"]
+        out["midpoint"] = scene.needle_point(0.0)[0]
         out["stage_id"] = np.array(STAGES.index(self._current_stage()), dtype=np.int64)
         return out
 
