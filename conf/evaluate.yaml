@@ -17,3 +17,7 @@ hold_steps: 1               # inference latency: the arm holds its last command 
                             # steps per replan (1 step = 33 ms >= the 18 ms K=2 chunk on 2 cores)
 threads: 2
 out_dir: ${hydra:runtime.output_dir}
+video:                      # multi-view GIFs of env 0's first episodes, in out_dir/videos
+  episodes: 2               # 0: none
+  every: 2                  # keep every 2nd control step (15 fps)
+  scale: 2                  # nearest-neighbour upscaling of the views

@@ -28,7 +28,7 @@ from tdhd_rl import keys
 from tdhd_rl.envs import make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import ChunkExecutor
+from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo
 
 log = logging.getLogger(__name__)
 
@@ -43,8 +43,22 @@ def validate(cfg: dict) -> None:
     for name in ("episodes", "num_envs", "chunks_per_batch"):
         if not isinstance(cfg[name], int) or cfg[name] < 1:
             raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
+    video = cfg.get("video") or {}
+    for name in ("episodes", "every", "scale"):
+        value = video.get(name, 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "episodes" else 1):
+            raise ValueError(f"video.{name} must be a {'non-negative' if name == 'episodes' else 'positive'} integer, got {value!r}.")
     if not Path(cfg["checkpoint"]).exists():
         raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+
+
+def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path):
+    """One suite env; under a :class:`MultiViewVideo` recorder when it records episodes (env 0)."""
+    env = make_env(name, seed=seed, **env_cfg)
+    if not video.get("episodes", 0):
+        return env
+    return TransformedEnv(env, MultiViewVideo(video_dir, episodes=video["episodes"], every=video.get("every", 2),
+                                              scale=video.get("scale", 2), prefix="env0_episode"))
 
 
 def build(cfg: dict, policy):
@@ -57,7 +71,13 @@ def build(cfg: dict, policy):
             f"{tuple(policy.config.image_size)}: set env.image_size."
         )
     env_cfg["image_size"] = tuple(policy.config.image_size)
-    makers = [functools.partial(make_env, cfg["env"]["name"], seed=cfg["seed"] + i, **env_cfg) for i in range(cfg["num_envs"])]
+    video = cfg.get("video") or {}
+    makers = [
+        functools.partial(_make_env, cfg["env"]["name"], seed=cfg["seed"] + i, env_cfg=env_cfg,
+                          video={**video, "episodes": video.get("episodes", 0) if i == 0 else 0},
+                          video_dir=Path(cfg["out_dir"]) / "videos")
+        for i in range(cfg["num_envs"])
+    ]
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(cfg["num_envs"], makers)
     env = TransformedEnv(
         base,
@@ -70,6 +90,7 @@ def evaluate(cfg: dict) -> dict:
     validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     policy = load_policy(cfg["checkpoint"]).eval()
+    cfg = {**cfg, "policy_variant": policy.config.variant}
     strategy, env = build(cfg, policy)
     policy.sampler.num_samples = strategy.num_samples
     stages = tuple(env.full_observation_spec[keys.SUCCESS].keys())  # in the suite's order
@@ -106,7 +127,8 @@ def evaluate(cfg: dict) -> dict:
                             done_per_env[e] += 1
                             index = len(episodes)
                             chunks.extend({"episode": index, **c} for c in run["chunks"])
-                            episodes.append({"episode": index, "env": e, **{s: bool(v) for s, v in zip(stages, run["success"])},
+                            episodes.append({"episode": index, "env": e, "env_episode": done_per_env[e] - 1,
+                                             **{s: bool(v) for s, v in zip(stages, run["success"])},
                                              "steps": run["steps"], "chunks": len(run["chunks"])})
                             bar.update()
                         running[e] = fresh()
@@ -158,12 +180,18 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
     exec_by_stage = {s: [c["exec_len"] for c in chunks if c["stage"] == s] for s in stages}
     metrics = {
         "strategy": repr(strategy),
+        "strategy_name": cfg.get("strategy_name"),  # the conf/strategy choice, when run by Hydra
+        "env": cfg["env"]["name"],
+        "policy": cfg.get("policy_variant"),
         "checkpoint": str(cfg["checkpoint"]),
         "episodes": len(episodes),
         "rates": {k: {"value": r.value, "successes": r.successes, "trials": r.trials, "ci95": r.interval} for k, r in rates.items()},
         "mean_exec_len": {s: (float(np.mean(v)) if v else None) for s, v in exec_by_stage.items()},
         "mean_steps": float(np.mean([ep["steps"] for ep in episodes])) if episodes else None,
         "replans_per_episode": float(np.mean([ep["chunks"] for ep in episodes])) if episodes else None,
+        # the recorded episodes of env 0 (MultiViewVideo), with their outcome
+        "videos": {f"videos/env0_episode{ep['env_episode']}.gif": {s: ep[s] for s in stages}
+                   for ep in episodes if ep["env"] == 0 and (out / "videos" / f"env0_episode{ep['env_episode']}.gif").exists()},
     }
     _write_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
     for name, rows in (("episodes.csv", episodes), ("chunks.csv", chunks)):
@@ -183,7 +211,10 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    metrics = evaluate(OmegaConf.to_container(cfg, resolve=True))
+    from hydra.core.hydra_config import HydraConfig
+
+    choice = HydraConfig.get().runtime.choices.get("strategy")
+    metrics = evaluate({**OmegaConf.to_container(cfg, resolve=True), "strategy_name": choice})
     for k, r in metrics["rates"].items():
         lo, hi = r["ci95"]
         print(f"{k:>28}: {100 * r['value']:5.1f}%  [{100 * lo:.1f}, {100 * hi:.1f}]  ({r['successes']}/{r['trials']})")

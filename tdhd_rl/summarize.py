@@ -1,38 +1,136 @@
-"""Merge evaluation runs into one table: ``python -m tdhd_rl.summarize <dir> [--out table.md]``.
+"""Merge evaluation runs into the paper's tables: ``python -m tdhd_rl.summarize <dir> [--out table.md]``.
 
 Finds every ``metrics.json`` under ``dir`` (a Hydra multirun folder, or any tree of evaluation
-outputs), and writes one Markdown table: a row per (checkpoint, strategy), columns per stage,
-SR_e2e and the conditional rates with Wilson 95% intervals, and the mean executed length.
+outputs) and pools the runs of the same (env, checkpoint, strategy) — e.g. the seeds of a
+sweep — by adding their successes and trials. Writes Markdown:
+
+- **Table I** (methods x stages): a row per policy and execution (``pi0 + fixed s=25``,
+  ``pi0 + TDHD``), the per-stage rates, the total (SR_e2e) and the conditional rates;
+- **Table II** (ablation on execution strategies): Fixed s_max, Fixed s_best (the fixed
+  horizon with the best SR_e2e, then the best stage rates, of those evaluated) and TDHD, per stage;
+- the full list of runs, with mean executed lengths.
+
+Every rate carries its Wilson 95% interval and trial count.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import tempfile
+from collections import defaultdict
 from pathlib import Path
 
-__all__ = ["summarize"]
+from tdhd_rl.metrics import Rate
+
+__all__ = ["load_runs", "summarize"]
 
 
 def _cell(rate: dict) -> str:
     lo, hi = rate["ci95"]
-    return f"{100 * rate['value']:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] (n={rate['trials']})"
+    return f"{100 * rate['value']:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] (n={rate['trials']})" if rate["trials"] else "-"
+
+
+def _fixed_s(strategy: str) -> int | None:
+    match = re.match(r"FixedHorizon\(s=(\d+)", strategy)
+    return int(match.group(1)) if match else None
+
+
+def _s_max(strategy: str) -> int | None:
+    match = re.search(r"s_max=(\d+)", strategy)
+    return int(match.group(1)) if match else None
+
+
+def load_runs(root: str | Path) -> list[dict]:
+    """The runs under ``root``, pooled per (env, checkpoint, strategy), in a stable order."""
+    paths = sorted(Path(root).rglob("metrics.json"))
+    if not paths:
+        raise FileNotFoundError(f"no metrics.json under {root}.")
+    groups = defaultdict(list)
+    for path in paths:
+        m = json.loads(path.read_text())
+        groups[(m.get("env", ""), m["checkpoint"], m["strategy"])].append(m)
+    runs = []
+    for (env, checkpoint, strategy), ms in groups.items():
+        rates = {}
+        for name in dict.fromkeys(k for m in ms for k in m["rates"]):
+            rate = Rate(sum(m["rates"][name]["successes"] for m in ms if name in m["rates"]),
+                        sum(m["rates"][name]["trials"] for m in ms if name in m["rates"]))
+            rates[name] = {"value": rate.value, "successes": rate.successes, "trials": rate.trials, "ci95": rate.interval}
+        lens = defaultdict(list)
+        for m in ms:
+            for stage, v in m["mean_exec_len"].items():
+                if v is not None:
+                    lens[stage].append(v)
+        runs.append({
+            "env": env, "checkpoint": checkpoint, "strategy": strategy, "runs": len(ms),
+            "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
+            "strategy_name": ms[0].get("strategy_name"),
+            "episodes": sum(m["episodes"] for m in ms), "rates": rates,
+            "mean_exec_len": {s: sum(v) / len(v) for s, v in lens.items()},
+        })
+    return runs
+
+
+def _execution(run: dict) -> str:
+    s = _fixed_s(run["strategy"])
+    return f"fixed s={s}" if s is not None else ("TDHD" if run["strategy"].startswith("TDHD") else run["strategy"])
+
+
+def _stage_names(runs: list[dict]) -> tuple[list[str], list[str]]:
+    names = list(dict.fromkeys(k for r in runs for k in r["rates"]))
+    stages = [k for k in names if k != "e2e" and "|" not in k]
+    return stages, [k for k in names if "|" in k]
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _best_fixed(runs: list[dict], stages: list[str]) -> dict | None:
+    fixed = [r for r in runs if _fixed_s(r["strategy"]) is not None]
+    if not fixed:
+        return None
+    return max(fixed, key=lambda r: (r["rates"].get("e2e", {}).get("value", 0.0),
+                                     sum(r["rates"][s]["value"] for s in stages if s in r["rates"]),
+                                     -_fixed_s(r["strategy"])))
 
 
 def summarize(root: str | Path) -> str:
-    runs = sorted(Path(root).rglob("metrics.json"))
-    if not runs:
-        raise FileNotFoundError(f"no metrics.json under {root}.")
-    metrics = [json.loads(p.read_text()) for p in runs]
-    columns = list(dict.fromkeys(k for m in metrics for k in m["rates"]))
-    lines = ["| checkpoint | strategy | " + " | ".join(columns) + " | mean exec len |",
-             "|" + "---|" * (len(columns) + 3)]
-    for m in metrics:
-        cells = [_cell(m["rates"][c]) if c in m["rates"] else "" for c in columns]
-        lens = ", ".join(f"{s} {v:.1f}" for s, v in m["mean_exec_len"].items() if v is not None)
-        lines.append(f"| {Path(m['checkpoint']).parent.name} | {m['strategy']} | " + " | ".join(cells) + f" | {lens} |")
-    return "\n".join(lines) + "\n"
+    """Table I, Table II and the run list of the evaluations under ``root`` (Markdown)."""
+    runs = load_runs(root)
+    out = []
+    for env in dict.fromkeys(r["env"] for r in runs):
+        env_runs = [r for r in runs if r["env"] == env]
+        stages, conditional = _stage_names(env_runs)
+        title = f" ({env})" if env else ""
+        out += [f"### Table I{title}: success rate per method (%)", ""]
+        out += _table(["method", *stages, "total (SR_e2e)", *(f"SR({c})" for c in conditional)], [
+            [f"{r['policy']} + {_execution(r)}", *(_cell(r["rates"][k]) for k in [*stages, "e2e", *conditional])]
+            for r in env_runs
+        ]) + [""]
+        for checkpoint in dict.fromkeys(r["checkpoint"] for r in env_runs):
+            ck = [r for r in env_runs if r["checkpoint"] == checkpoint]
+            tdhd = [r for r in ck if r["strategy"].startswith("TDHD")]
+            s_max = _s_max(tdhd[0]["strategy"]) if tdhd else max((_fixed_s(r["strategy"]) or 0) for r in ck)
+            rows = []
+            for r in ck:
+                if _fixed_s(r["strategy"]) == s_max:
+                    rows.append([f"Fixed s_max (s={s_max})", *(_cell(r["rates"][s]) for s in stages)])
+                    break
+            best = _best_fixed(ck, stages)
+            if best is not None:
+                rows.append([f"Fixed s_best (s={_fixed_s(best['strategy'])})", *(_cell(best["rates"][s]) for s in stages)])
+            rows += [[f"TDHD ({r['strategy_name'] or 'tdhd'})", *(_cell(r["rates"][s]) for s in stages)] for r in tdhd]
+            out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}) (%)", ""]
+            out += _table(["method", *stages], rows) + [""]
+        out += [f"### All runs{title}", ""]
+        out += _table(["checkpoint", "strategy", "runs", "episodes", "SR_e2e", "mean exec len"], [
+            [r["checkpoint"], r["strategy"], str(r["runs"]), str(r["episodes"]), _cell(r["rates"]["e2e"]),
+             ", ".join(f"{s} {v:.1f}" for s, v in r["mean_exec_len"].items())] for r in env_runs
+        ]) + [""]
+    return "\n".join(out)
 
 
 def main(argv=None) -> None:
@@ -43,7 +141,8 @@ def main(argv=None) -> None:
     table = summarize(args.root)
     print(table)
     if args.out is not None:
-        with tempfile.NamedTemporaryFile("w", dir=args.out.parent or ".", delete=False, suffix=".tmp") as f:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
             f.write(table)
         os.replace(f.name, args.out)
 

@@ -100,7 +100,9 @@ def test_summarize_merges_runs(tiny_checkpoint, tmp_path):
     for strategy in ("fixed_s5", "fixed_s10"):
         evaluate(eval_cfg(tiny_checkpoint, tmp_path / strategy, strategy, episodes=2))
     table = summarize(tmp_path)
-    assert table.count("FixedHorizon(s=") == 2 and "| reach | e2e |" in table
+    assert table.count("FixedHorizon(s=") == 2
+    assert "| method | reach | total (SR_e2e) |" in table and "pi0 + fixed s=5 |" in table
+    assert "Fixed s_max (s=10)" in table and "Fixed s_best (s=" in table
     with pytest.raises(FileNotFoundError, match="no metrics.json"):
         summarize(tmp_path / "empty")
 
@@ -142,3 +144,52 @@ def test_each_env_contributes_its_quota(tiny_checkpoint, tmp_path):
     evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", episodes=5, num_envs=2))
     envs = [int(r["env"]) for r in csv.DictReader((tmp_path / "episodes.csv").open())]
     assert sorted(envs) == [0, 0, 0, 1, 1]
+
+
+def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/policy.pt"):
+    from tdhd_rl.metrics import Rate
+
+    def rate(k, n):
+        r = Rate(k, n)
+        return {"value": r.value, "successes": k, "trials": n, "ci95": r.interval}
+
+    root.mkdir(parents=True, exist_ok=True)
+    reach, pick = successes
+    (root / "metrics.json").write_text(json.dumps({
+        "strategy": strategy, "strategy_name": name, "env": "needle", "policy": "pi0", "checkpoint": checkpoint,
+        "episodes": trials, "mean_exec_len": {"reach": 10.0, "pick": None},
+        "rates": {"reach": rate(reach, trials), "pick": rate(pick, trials), "e2e": rate(pick, trials),
+                  "pick|reach": rate(pick, reach)},
+    }))
+
+
+def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
+    from tdhd_rl.summarize import load_runs, summarize
+
+    _metrics(tmp_path / "0", "FixedHorizon(s=5, num_samples=1)", (9, 4), 10)
+    _metrics(tmp_path / "1", "FixedHorizon(s=5, num_samples=1)", (10, 6), 10)  # a second seed: pooled
+    _metrics(tmp_path / "2", "FixedHorizon(s=25, num_samples=1)", (10, 8), 10)
+    _metrics(tmp_path / "3", "TDHDTransform(theta_abs=0.1, r_thresh=2.0, s_min=5, s_max=25, xi=1e-06, num_samples=2)",
+             (10, 9), 10, name="tdhd_pi0_needle")
+    runs = load_runs(tmp_path)
+    pooled = next(r for r in runs if r["strategy"].startswith("FixedHorizon(s=5"))
+    assert pooled["runs"] == 2 and pooled["rates"]["pick"]["successes"] == 10 and pooled["rates"]["pick"]["trials"] == 20
+    assert pooled["rates"]["pick|reach"]["trials"] == 19
+    table = summarize(tmp_path)
+    assert "| pi0 + fixed s=5 | 95.0 [76-99] (n=20) | 50.0 [30-70] (n=20) |" in table
+    assert "| Fixed s_max (s=25) |" in table and "| Fixed s_best (s=25) |" in table  # 8/10 beats 10/20
+    assert "| TDHD (tdhd_pi0_needle) | 100.0 [72-100] (n=10) | 90.0 [60-98] (n=10) |" in table
+
+
+def test_evaluate_records_multi_view_videos(tiny_checkpoint, tmp_path):
+    import imageio.v3 as iio
+
+    from tdhd_rl.evaluate import evaluate
+
+    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", **{"video.episodes": 1, "video.scale": 1}))
+    assert list(metrics["videos"]) == ["videos/env0_episode0.gif"]
+    frames = iio.imread(tmp_path / "videos" / "env0_episode0.gif")
+    # three 16x16 views side by side under a caption band; every 2nd step of a 30-step episode + the last
+    assert frames.shape[1:] == (12 + 16 + 4, 3 * 16 + 4 * 2, 3) and 2 <= frames.shape[0] <= 16
+    with pytest.raises(ValueError, match="video.every must be a positive integer, got 0"):
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", **{"video.every": 0}))

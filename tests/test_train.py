@@ -92,3 +92,46 @@ def test_lerobot_round_trip(data_dir, tmp_path):
     assert torch.equal(a[keys.CHUNK], b[keys.CHUNK]) and torch.equal(a[keys.ACTION_IS_PAD], b[keys.ACTION_IS_PAD])
     assert torch.equal(a[keys.camera_key("left_wrist")], b[keys.camera_key("left_wrist")])
     assert theirs.instructions == ours.instructions
+
+
+def calibrate_cfg(checkpoint, data_dir, out, **overrides):
+    base = dict(checkpoint=str(checkpoint), data_dir=str(data_dir), tasks=["needle_reach", "needle_pick"], split="test",
+                observations=24, batch_size=16, quantile=0.9, s_min=2, s_max=6, xi=1e-6, seed=0, threads=1, out=str(out))
+    base.update(overrides)
+    return base
+
+
+def test_calibrate_writes_a_strategy_the_rule_uses(data_dir, tmp_path):
+    import yaml
+    from hydra.utils import instantiate
+
+    from tdhd_rl.calibrate import calibrate
+    from tdhd_rl.transforms import TDHDTransform
+
+    Trainer(cfg(data_dir, tmp_path / "run")).run()
+    out = tmp_path / "strategy" / "tdhd_mine.yaml"
+    summary = calibrate(calibrate_cfg(tmp_path / "run" / "policy.pt", data_dir, out))
+    assert summary["observations"] == 24 and 2 <= summary["mean_exec_len"] <= 6
+    assert abs(sum(summary["exec_len_fraction"].values()) - 1.0) < 1e-9
+    strategy = instantiate(yaml.safe_load(out.read_text()))
+    assert isinstance(strategy, TDHDTransform) and strategy.s_max == 6
+    assert strategy.theta_abs == pytest.approx(summary["theta_abs"]) and strategy.theta_abs > 0
+    assert out.with_suffix(".png").stat().st_size > 1000
+    # same seed, same thresholds
+    again = calibrate(calibrate_cfg(tmp_path / "run" / "policy.pt", data_dir, tmp_path / "again.yaml"))
+    assert again["theta_abs"] == summary["theta_abs"] and again["r_thresh"] == summary["r_thresh"]
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"quantile": 0.0}, r"quantile must be in \(0, 1\], got 0.0"),
+    ({"s_min": 9}, r"s_min \(9\) must not exceed s_max \(6\)"),
+    ({"observations": 0}, "observations must be a positive integer, got 0"),
+    ({"split": "validation"}, "no validation episodes"),
+])
+def test_calibrate_rejects_bad_config(data_dir, tmp_path, overrides, match):
+    from tdhd_rl.calibrate import calibrate
+    from tdhd_rl.modules import make_policy, save_policy
+
+    checkpoint = save_policy(make_policy(TINY, seed=0), tmp_path / "policy.pt")
+    with pytest.raises((ValueError, FileNotFoundError), match=match):
+        calibrate(calibrate_cfg(checkpoint, data_dir, tmp_path / "s.yaml", **overrides))

@@ -13,16 +13,19 @@ from tdhd_rl.transforms.horizon_rule import (
 from tdhd_rl.transforms.strategy import HorizonStrategy, samples_divergence
 from tdhd_rl.transforms.tdhd import TDHDTransform
 from tdhd_rl.transforms.unnormalize import UnnormalizeChunk
+from tdhd_rl.transforms.video import MultiViewVideo, tile_views
 
 __all__ = [
     "ChunkExecutor",
     "FixedHorizon",
     "HorizonStrategy",
+    "MultiViewVideo",
     "TDHDTransform",
     "UnnormalizeChunk",
     "calibrate_thresholds",
     "samples_divergence",
     "select_horizon",
+    "tile_views",
     "trajectory_divergence",
     "validate_rule_parameters",
 ]

@@ -1,0 +1,136 @@
+"""Calibrate TDHD's thresholds for a checkpoint: ``python -m tdhd_rl.calibrate``.
+
+The paper gives no values for ``theta_abs`` and ``r_thresh``; their scale depends on the policy,
+the noise scale ``eps`` and the action normalization. This app runs the policy with ``K = 2`` on
+observations of the held-out split of the demonstrations, measures the step-wise divergence of
+every chunk, takes the ``quantile`` of each rule's statistic over steps ``1 <= i < s_max``
+(:func:`~tdhd_rl.transforms.calibrate_thresholds`) and writes a strategy YAML that
+``python -m tdhd_rl.evaluate strategy=<name>`` uses (put it in ``conf/strategy/``). It prints
+the executed lengths the rule would pick on the same chunks, and plots their histogram and the
+divergence quantiles beside the YAML.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from tdhd_rl.data.dataset import EpisodeDataset, episode_files
+from tdhd_rl.modules import load_policy
+from tdhd_rl.transforms import calibrate_thresholds, samples_divergence, select_horizon, validate_rule_parameters
+from tdhd_rl.transforms.tdhd import DEFAULTS
+
+log = logging.getLogger(__name__)
+__all__ = ["calibrate"]
+
+
+def validate(cfg: dict) -> None:
+    for name in ("observations", "batch_size"):
+        if isinstance(cfg[name], bool) or not isinstance(cfg[name], int) or cfg[name] < 1:
+            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
+    if not 0.0 < cfg["quantile"] <= 1.0:
+        raise ValueError(f"quantile must be in (0, 1], got {cfg['quantile']!r}.")
+    validate_rule_parameters(theta_abs=DEFAULTS["theta_abs"], r_thresh=DEFAULTS["r_thresh"], s_min=cfg["s_min"],
+                             s_max=cfg["s_max"], xi=cfg["xi"])
+    if not Path(cfg["checkpoint"]).exists():
+        raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        f.write(text)
+    os.replace(f.name, path)
+
+
+def _plot(path: Path, divergence: np.ndarray, exec_len: np.ndarray, thresholds: dict, s_max: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    steps = np.arange(divergence.shape[1])
+    for q in (0.5, 0.9, 0.99):
+        axes[0].plot(steps, np.quantile(divergence, q, axis=0), label=f"{int(q * 100)}th percentile")
+    axes[0].axhline(thresholds["theta_abs"], color="k", ls="--", lw=1, label="theta_abs")
+    axes[0].axvline(s_max, color="gray", ls=":", lw=1, label="s_max")
+    axes[0].set(title="divergence between the K = 2 samples", xlabel="chunk step i", ylabel="delta_i", yscale="log")
+    axes[0].legend(fontsize=8)
+    axes[1].hist(exec_len, bins=range(1, s_max + 2), color="tab:orange")
+    axes[1].set(title=f"executed length the rule picks (mean {exec_len.mean():.1f})", xlabel="s*", ylabel="chunks")
+    fig.tight_layout()
+    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".png") as f:
+        fig.savefig(f, format="png", dpi=110)
+    os.replace(f.name, path)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def calibrate(cfg: dict) -> dict:
+    """Measure divergences on held-out observations, write the strategy YAML; return a summary."""
+    validate(cfg)
+    torch.set_num_threads(int(cfg["threads"]))
+    torch.manual_seed(cfg["seed"])
+    policy = load_policy(cfg["checkpoint"]).eval()
+    policy.sampler.num_samples = 2
+    files = episode_files(cfg["data_dir"], cfg["tasks"], cfg["split"])
+    if not files:
+        raise FileNotFoundError(f"no {cfg['split']} episodes of {list(cfg['tasks'])} under {cfg['data_dir']}.")
+    dataset = EpisodeDataset(files, policy.config.horizon)
+    generator = torch.Generator().manual_seed(cfg["seed"])
+    divergences = []
+    with tqdm(total=cfg["observations"], desc="measuring divergence", unit="obs") as bar:
+        while sum(len(d) for d in divergences) < cfg["observations"]:
+            n = min(cfg["batch_size"], cfg["observations"] - sum(len(d) for d in divergences))
+            batch = dataset.sample(n, generator=generator)
+            out = policy(batch.select(*policy.encoder.in_keys, strict=False))
+            divergences.append(samples_divergence(out.get(("vla_action", "samples"))))
+            bar.update(n)
+    divergence = torch.cat(divergences)
+    thresholds = calibrate_thresholds(divergence, s_max=cfg["s_max"], quantile=cfg["quantile"], xi=cfg["xi"])
+    exec_len = select_horizon(divergence, **thresholds, s_min=cfg["s_min"], s_max=cfg["s_max"], xi=cfg["xi"])
+    out = Path(cfg["out"])
+    header = (
+        "# TDHD thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):\n"
+        f"#   checkpoint={cfg['checkpoint']} data_dir={cfg['data_dir']} split={cfg['split']}\n"
+        f"#   observations={len(divergence)} quantile={cfg['quantile']} seed={cfg['seed']}\n"
+        f"# on those chunks the rule picks a mean executed length of {exec_len.float().mean():.2f} steps.\n"
+    )
+    strategy = {
+        "_target_": "tdhd_rl.transforms.TDHDTransform",
+        "theta_abs": float(f"{thresholds['theta_abs']:.6g}"),
+        "r_thresh": float(f"{thresholds['r_thresh']:.6g}"),
+        "s_min": cfg["s_min"], "s_max": cfg["s_max"], "xi": cfg["xi"], "num_samples": 2,
+    }
+    _write_atomic(out, header + OmegaConf.to_yaml(OmegaConf.create(strategy)))
+    lengths = exec_len.numpy()
+    _plot(out.with_suffix(".png"), divergence.numpy(), lengths, thresholds, cfg["s_max"])
+    summary = {
+        **strategy, "strategy_file": str(out), "observations": len(divergence),
+        "mean_exec_len": float(lengths.mean()),
+        "exec_len_fraction": {int(s): float((lengths == s).mean()) for s in np.unique(lengths)},
+    }
+    _write_atomic(out.with_suffix(".json"), json.dumps(summary, indent=2))
+    log.info("wrote %s: theta_abs=%.4g r_thresh=%.4g (mean exec_len %.2f)", out, strategy["theta_abs"],
+             strategy["r_thresh"], summary["mean_exec_len"])
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="calibrate")
+def main(cfg: DictConfig) -> None:
+    summary = calibrate(OmegaConf.to_container(cfg, resolve=True))
+    print(f"theta_abs={summary['theta_abs']} r_thresh={summary['r_thresh']} -> {summary['strategy_file']}")
+    print(f"mean executed length on {summary['observations']} held-out chunks: {summary['mean_exec_len']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
