@@ -1,5 +1,9 @@
 # make test  : create .venv if missing, install torch, then the package (editable, dev extra), run tests
-# make demo  : the main job (for now: the TDHD gate on the mock dual-arm env)
+# make demo  : the main job: fixed-horizon vs TDHD execution of the shipped pi0 checkpoint on the
+#              needle suite, printed as the paper's Table I / Table II (runs/demo/tables.md)
+# make train-demo : the recorded command that produced the shipped checkpoint and its thresholds
+# make reproduce  : collection -> training -> calibration -> evaluation sweep, from nothing (runs/reproduce)
+# make demo-mock  : the TDHD gate on the mock dual-arm env (seconds)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -7,7 +11,15 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.tdhd_rl-installed
 
-.PHONY: install test test-slow demo clean
+# the demo checkpoint (docs/results.md): data seed 0, training seed 0, 20000 steps of batch 64
+DEMO_DATA ?= data/needle
+DEMO_RUN ?= runs/pi0_needle
+DEMO_CKPT ?= checkpoints/pi0_needle.pt
+DEMO_STRATEGY ?= tdhd_pi0_needle
+DEMO_EPISODES ?= 20
+REPRO ?= runs/reproduce
+
+.PHONY: install test test-slow demo demo-mock train-demo reproduce clean
 
 install: $(STAMP)
 
@@ -25,7 +37,30 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 demo: $(STAMP)
+	rm -rf runs/demo
+	$(BIN)/python -m tdhd_rl.evaluate --multirun checkpoint=$(DEMO_CKPT) strategy=fixed_smax,$(DEMO_STRATEGY) \
+		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo
+	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md
+
+demo-mock: $(STAMP)
 	$(BIN)/python -m tdhd_rl.demo
 
+train-demo: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect out_dir=$(DEMO_DATA) seed=0
+	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(DEMO_DATA) out_dir=$(DEMO_RUN) seed=0 steps=20000
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(DEMO_RUN)/policy.pt data_dir=$(DEMO_DATA) \
+		out=conf/strategy/$(DEMO_STRATEGY).yaml
+	mkdir -p $(dir $(DEMO_CKPT)) && cp $(DEMO_RUN)/policy.pt $(DEMO_CKPT)
+
+reproduce: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect out_dir=$(REPRO)/data seed=0
+	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(REPRO)/data out_dir=$(REPRO)/pi0_needle seed=0 steps=20000
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(REPRO)/pi0_needle/policy.pt data_dir=$(REPRO)/data \
+		out=$(REPRO)/conf/strategy/tdhd_calibrated.yaml
+	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/pi0_needle/policy.pt \
+		'hydra.searchpath=[file://$(abspath $(REPRO))/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
+		hydra.sweep.dir=$(REPRO)/eval
+	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/eval --out $(REPRO)/tables.md
+
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun
+	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun runs/demo

@@ -10,7 +10,8 @@ defaults:
 checkpoint: runs/pi0_needle/policy.pt
 episodes: 50                # trials
 num_envs: 2                 # envs stepped in one batch
-parallel: false             # ParallelEnv (processes) instead of SerialEnv
+parallel: false             # ParallelEnv (processes) instead of SerialEnv, under one Collector
+collector: single           # or multi_sync: MultiSyncCollector, one worker process per env
 chunks_per_batch: 8         # collector frames per env per batch
 seed: 1000                  # evaluation seeds, disjoint from the demonstrations' (0 .. 3000)
 hold_steps: 1               # inference latency: the arm holds its last command this many control

@@ -7,6 +7,7 @@ mean executed length per stage, and the per-chunk record are written to ``out_di
 """
 from __future__ import annotations
 
+import copy
 import csv
 import functools
 import json
@@ -20,15 +21,15 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 from tqdm import tqdm
 
 from tdhd_rl import keys
-from tdhd_rl.envs import make_env
+from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo
+from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo, UnnormalizeChunk
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,10 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def validate(cfg: dict) -> None:
+    if cfg.get("collector", "single") not in ("single", "multi_sync"):
+        raise ValueError(f"collector must be 'single' or 'multi_sync', got {cfg['collector']!r}.")
+    if cfg["env"]["name"] not in TASKS:
+        raise ValueError(f"unknown env {cfg['env']['name']!r}; choose one of {sorted(TASKS)}.")
     for name in ("episodes", "num_envs", "chunks_per_batch"):
         if not isinstance(cfg[name], int) or cfg[name] < 1:
             raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
@@ -61,8 +66,17 @@ def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Pa
                                               scale=video.get("scale", 2), prefix="env0_episode"))
 
 
+def _worker_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, strategy_cfg: dict,
+                horizon: int, hold_steps: int, unnormalizer, threads: int):
+    """One unbatched env with executor + unnormalizer + strategy: a MultiSyncCollector worker's env."""
+    torch.set_num_threads(threads)
+    base = _make_env(name, seed=seed, env_cfg=env_cfg, video=video, video_dir=video_dir)
+    return TransformedEnv(base, Compose(ChunkExecutor(horizon=horizon, hold_steps=hold_steps), unnormalizer,
+                                        instantiate(strategy_cfg)))
+
+
 def build(cfg: dict, policy):
-    """The strategy, and the batched suite env with executor + unnormalizer + strategy."""
+    """The strategy, and the env makers (one per env) with their settings."""
     strategy = instantiate(cfg["strategy"])  # validates its arguments before any env exists
     env_cfg = {k: v for k, v in cfg["env"].items() if k not in ("_target_", "name", "seed")}
     if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
@@ -78,12 +92,33 @@ def build(cfg: dict, policy):
                           video_dir=Path(cfg["out_dir"]) / "videos")
         for i in range(cfg["num_envs"])
     ]
-    base = (ParallelEnv if cfg["parallel"] else SerialEnv)(cfg["num_envs"], makers)
+    return strategy, makers
+
+
+def make_collector(cfg: dict, policy, strategy, makers):
+    """``Collector`` over one batched env (``SerialEnv``, or ``ParallelEnv`` with ``parallel``), or
+    ``MultiSyncCollector`` with one worker process per env (``collector=multi_sync``). Either way
+    a batch reshapes to ``[env, chunk]``."""
+    n_envs, frames = cfg["num_envs"], cfg["num_envs"] * cfg["chunks_per_batch"]
+    if cfg.get("collector", "single") == "multi_sync":
+        workers = [
+            functools.partial(_worker_env, **maker.keywords, name=maker.args[0], strategy_cfg=cfg["strategy"],
+                              horizon=policy.config.horizon, hold_steps=cfg["hold_steps"],
+                              # its own copy of the statistics: the collector ships the policy's
+                              # tensors to the workers separately
+                              unnormalizer=UnnormalizeChunk(copy.deepcopy(policy.action_normalizer)),
+                              threads=max(1, int(cfg["threads"]) // n_envs))
+            for maker in makers
+        ]
+        return MultiSyncCollector(workers, policy, frames_per_batch=frames, total_frames=-1, cat_results="stack",
+                                  num_sub_threads=max(1, int(cfg["threads"]) // n_envs),
+                                  auto_register_policy_transforms=False)
+    base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
     env = TransformedEnv(
         base,
         Compose(ChunkExecutor(horizon=policy.config.horizon, hold_steps=cfg["hold_steps"]), policy.unnormalizer(), strategy),
     )
-    return strategy, env
+    return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
 
 
 def evaluate(cfg: dict) -> dict:
@@ -91,14 +126,11 @@ def evaluate(cfg: dict) -> dict:
     torch.set_num_threads(int(cfg["threads"]))
     policy = load_policy(cfg["checkpoint"]).eval()
     cfg = {**cfg, "policy_variant": policy.config.variant}
-    strategy, env = build(cfg, policy)
+    strategy, makers = build(cfg, policy)
     policy.sampler.num_samples = strategy.num_samples
-    stages = tuple(env.full_observation_spec[keys.SUCCESS].keys())  # in the suite's order
+    stages = TASKS[cfg["env"]["name"]].stages  # in the suite's order
     n_envs = cfg["num_envs"]
-    collector = Collector(
-        env, policy, frames_per_batch=n_envs * cfg["chunks_per_batch"], total_frames=-1,
-        auto_register_policy_transforms=False,
-    )
+    collector = make_collector(cfg, policy, strategy, makers)
     episodes, chunks = [], []
 
     def fresh():

@@ -193,3 +193,25 @@ def test_evaluate_records_multi_view_videos(tiny_checkpoint, tmp_path):
     assert frames.shape[1:] == (12 + 16 + 4, 3 * 16 + 4 * 2, 3) and 2 <= frames.shape[0] <= 16
     with pytest.raises(ValueError, match="video.every must be a positive integer, got 0"):
         evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", **{"video.every": 0}))
+
+
+@pytest.mark.slow
+def test_multi_sync_collector_gives_the_same_bookkeeping(tiny_checkpoint, tmp_path):
+    import csv
+
+    from tdhd_rl.evaluate import evaluate
+
+    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", episodes=4, num_envs=2, collector="multi_sync",
+                                **{"video.episodes": 1}))
+    assert metrics["episodes"] == 4 and metrics["rates"]["reach"]["trials"] == 4
+    assert metrics["mean_exec_len"]["reach"] == 5.0
+    envs = sorted(int(r["env"]) for r in csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert envs == [0, 0, 1, 1]
+    assert list(metrics["videos"]) == ["videos/env0_episode0.gif"]  # written by the worker process
+
+
+def test_unknown_collector_is_named(tiny_checkpoint, tmp_path):
+    from tdhd_rl.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="collector must be 'single' or 'multi_sync', got 'ray'"):
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", collector="ray"))

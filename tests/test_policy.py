@@ -250,3 +250,23 @@ def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
     assert restored.tokenizer.vocab == tokenizer.vocab
     obs[keys.NOISE_IN] = torch.randn(3, 2, 8, 14)
     assert torch.equal(restored(obs.clone())[keys.SAMPLES], policy(obs.clone())[keys.SAMPLES])
+
+
+def _draw_in_child(sampler, queue):
+    queue.put(sampler.draw_noise(1, "cpu"))
+
+
+def test_policy_crosses_into_a_spawned_process():
+    # collector worker processes (MultiSyncCollector, spawn) receive the policy through
+    # torch.multiprocessing; its noise generator must arrive with its state
+    import torch.multiprocessing as mp
+
+    policy = make_policy(dict(TINY, num_samples=2), seed=3)
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_draw_in_child, args=(policy.sampler, queue))
+    child.start()
+    noise = queue.get(timeout=60)
+    child.join(timeout=60)
+    assert child.exitcode == 0
+    torch.testing.assert_close(noise, policy.sampler.draw_noise(1, "cpu"))  # the same next draw

@@ -1,6 +1,8 @@
 # @package _global_
 # Table I (methods x stages): each trained policy with fixed-horizon execution and with TDHD.
 #   python -m tdhd_rl.evaluate +experiment=table1 ; python -m tdhd_rl.summarize multirun/<date>/<time>
+# More methods: checkpoint=checkpoints/pi0_needle.pt,runs/pi05_needle/policy.pt (each TDHD
+# strategy calibrated for its checkpoint: python -m tdhd_rl.calibrate).
 defaults:
   - override /env: needle
 
@@ -9,5 +11,5 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      checkpoint: runs/pi0_needle/policy.pt,runs/pi05_needle/policy.pt
-      strategy: fixed_smax,tdhd
+      checkpoint: checkpoints/pi0_needle.pt
+      strategy: fixed_smax,tdhd_pi0_needle

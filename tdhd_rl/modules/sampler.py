@@ -46,6 +46,24 @@ class FlowMatchingSampler(TensorDictModuleBase):
         self.in_keys = [KV_CACHE, PREFIX_MASK, NORM_STATE]
         self.out_keys = [keys.SAMPLES, keys.NOISE, keys.CHUNK]
 
+    def __getstate__(self):
+        # torch.multiprocessing's shared-memory pickling does not carry a torch.Generator into a
+        # spawned process (collector workers): carry its state as bytes and rebuild it there
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
+        state = dict(state)
+        generator = state.pop("generator", None)
+        state["_generator_state"] = None if generator is None else generator.get_state().numpy().tobytes()
+        return state
+
+    def __setstate__(self, state):
+        state = dict(state)
+        generator_state = state.pop("_generator_state", None)
+        super().__setstate__(state)
+        self.generator = None
+        if generator_state is not None:
+            self.generator = torch.Generator()
+            self.generator.set_state(torch.frombuffer(bytearray(generator_state), dtype=torch.uint8))
+
     def draw_noise(self, batch: int, device, dtype=torch.float32) -> torch.Tensor:
         cfg = self.expert.config
         shape = (batch, 1, cfg.horizon, cfg.action_dim)
