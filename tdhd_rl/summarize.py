@@ -24,7 +24,7 @@ from pathlib import Path
 
 from tdhd_rl.metrics import Rate
 
-__all__ = ["load_runs", "summarize"]
+__all__ = ["load_runs", "plot_sweep", "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -133,12 +133,59 @@ def summarize(root: str | Path) -> str:
     return "\n".join(out)
 
 
+def plot_sweep(root: str | Path, path: str | Path) -> Path:
+    """Per-stage success (hierarchical) and SR_e2e against the fixed horizon s, with TDHD as a
+    dashed line at its mean executed length, one panel per (env, checkpoint); Wilson 95% bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = load_runs(root)
+    panels = list(dict.fromkeys((r["env"], r["checkpoint"]) for r in runs))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), squeeze=False)
+    for ax, (env, checkpoint) in zip(axes[0], panels):
+        ck = [r for r in runs if (r["env"], r["checkpoint"]) == (env, checkpoint)]
+        stages, _ = _stage_names(ck)
+        fixed = sorted((r for r in ck if _fixed_s(r["strategy"]) is not None), key=lambda r: _fixed_s(r["strategy"]))
+        for i, name in enumerate([*stages, "e2e"]):
+            color = f"C{i}"
+            if fixed:
+                xs = [_fixed_s(r["strategy"]) for r in fixed]
+                ys = [100 * r["rates"][name]["value"] for r in fixed]
+                err = [[100 * max(0.0, r["rates"][name]["value"] - r["rates"][name]["ci95"][0]) for r in fixed],
+                       [100 * max(0.0, r["rates"][name]["ci95"][1] - r["rates"][name]["value"]) for r in fixed]]
+                ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, color=color, label=f"{name} (fixed s)")
+            for r in ck:
+                if r["strategy"].startswith("TDHD"):
+                    lens = [v for v in r["mean_exec_len"].values()]
+                    x = sum(lens) / len(lens) if lens else 0
+                    rate = r["rates"][name]
+                    yerr = [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
+                    ax.errorbar([x], [100 * rate["value"]], yerr=yerr, marker="*", ms=12, capsize=3, color=color,
+                                ls="none", label=f"{name} (TDHD, at its mean exec len)")
+        ax.set(title=f"{env} - {Path(checkpoint).name}", xlabel="executed length per chunk (steps)",
+               ylabel="success (%)", ylim=(-3, 103))
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".png") as f:
+        fig.savefig(f, format="png", dpi=110)
+    os.replace(f.name, path)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("root", type=Path)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--plot", type=Path, default=None, help="PNG: success against the fixed horizon, with TDHD")
     args = parser.parse_args(argv)
     table = summarize(args.root)
+    if args.plot is not None:
+        plot_sweep(args.root, args.plot)
     print(table)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -179,6 +179,11 @@ def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
     assert "| pi0 + fixed s=5 | 95.0 [76-99] (n=20) | 50.0 [30-70] (n=20) |" in table
     assert "| Fixed s_max (s=25) |" in table and "| Fixed s_best (s=25) |" in table  # 8/10 beats 10/20
     assert "| TDHD (tdhd_pi0_needle) | 100.0 [72-100] (n=10) | 90.0 [60-98] (n=10) |" in table
+    from tdhd_rl.summarize import main
+
+    main([str(tmp_path), "--out", str(tmp_path / "t" / "tables.md"), "--plot", str(tmp_path / "t" / "sweep.png")])
+    assert (tmp_path / "t" / "tables.md").read_text() == table
+    assert (tmp_path / "t" / "sweep.png").stat().st_size > 5000
 
 
 def test_evaluate_records_multi_view_videos(tiny_checkpoint, tmp_path):
