@@ -40,7 +40,7 @@ demo: $(STAMP)
 	rm -rf runs/demo
 	$(BIN)/python -m tdhd_rl.evaluate --multirun checkpoint=$(DEMO_CKPT) strategy=fixed_smax,$(DEMO_STRATEGY) \
 		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo
-	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md
+	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md --plot runs/demo/sweep.png
 
 demo-mock: $(STAMP)
 	$(BIN)/python -m tdhd_rl.demo
@@ -60,7 +60,7 @@ reproduce: $(STAMP)
 	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/pi0_needle/policy.pt \
 		'hydra.searchpath=[file://$(abspath $(REPRO))/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
 		hydra.sweep.dir=$(REPRO)/eval
-	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/eval --out $(REPRO)/tables.md
+	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/eval --out $(REPRO)/tables.md --plot $(REPRO)/sweep.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun runs/demo

@@ -17,6 +17,7 @@ ema_decay: 0.999           # the checkpointed policy is the EMA of the weights
 eval_every: 500            # validation loss on the test split (EMA weights)
 ckpt_every: 500            # atomic checkpoints: training state + the policy for evaluation
 log_every: 50
+logger: csv                # torchrl logger: csv, or tensorboard (needs the tensorboard package)
 stride: 1                  # keep every stride-th frame of each episode
 storage: memory            # or a folder for a disk-backed memmap storage
 resume: true               # continue the run in out_dir if it has a checkpoint

@@ -37,6 +37,24 @@ def validate(cfg: dict) -> None:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
     if not cfg["lr"] > 0:
         raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
+    logger = cfg.get("logger", "csv")
+    if logger not in ("csv", "tensorboard"):
+        raise ValueError(f"logger must be 'csv' or 'tensorboard', got {logger!r}.")
+    if logger == "tensorboard":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ImportError("logger=tensorboard needs the tensorboard package (pip install tensorboard); "
+                              "logger=csv needs nothing.")
+
+
+def make_logger(kind: str, out: Path):
+    """torchrl's CSV logger (default) or its TensorBoard logger, writing under ``out/train``."""
+    if kind == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="train", log_dir=str(out))
+    return CSVLogger(exp_name="train", log_dir=str(out))
 
 
 def _save_atomic(obj, path: Path) -> None:
@@ -74,7 +92,7 @@ class Trainer:
         self.step = 0
         if cfg["resume"] and (self.out / CHECKPOINT).exists():
             self._load()
-        self.logger = CSVLogger(exp_name="train", log_dir=str(self.out))
+        self.logger = make_logger(cfg.get("logger", "csv"), self.out)
 
     # -- checkpoints --------------------------------------------------------------------------
     def _state(self) -> dict:

@@ -60,7 +60,8 @@ def test_resume_continues_the_same_run(data_dir, tmp_path):
         torch.testing.assert_close(a, b, msg=name)
 
 
-@pytest.mark.parametrize("overrides, match", [(dict(steps=0), "steps"), (dict(ema_decay=1.0), "ema_decay"), (dict(lr=0), "lr")])
+@pytest.mark.parametrize("overrides, match", [(dict(steps=0), "steps"), (dict(ema_decay=1.0), "ema_decay"), (dict(lr=0), "lr"),
+                                              (dict(logger="wandb"), "logger must be 'csv' or 'tensorboard', got 'wandb'")])
 def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
     with pytest.raises(ValueError, match=match):
         Trainer(cfg(data_dir, tmp_path / "x", **overrides))
@@ -135,3 +136,15 @@ def test_calibrate_rejects_bad_config(data_dir, tmp_path, overrides, match):
     checkpoint = save_policy(make_policy(TINY, seed=0), tmp_path / "policy.pt")
     with pytest.raises((ValueError, FileNotFoundError), match=match):
         calibrate(calibrate_cfg(checkpoint, data_dir, tmp_path / "s.yaml", **overrides))
+
+
+def test_tensorboard_logger_or_a_clear_error(data_dir, tmp_path):
+    import importlib.util
+
+    config = cfg(data_dir, tmp_path, logger="tensorboard", steps=2)
+    if importlib.util.find_spec("tensorboard") is None:
+        with pytest.raises(ImportError, match="pip install tensorboard"):
+            Trainer(config)
+    else:
+        Trainer(config).run()
+        assert list(tmp_path.rglob("events.out.tfevents*"))
