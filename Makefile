@@ -49,7 +49,7 @@ train-demo: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect out_dir=$(DEMO_DATA) seed=0
 	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(DEMO_DATA) out_dir=$(DEMO_RUN) seed=0 steps=20000
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(DEMO_RUN)/policy.pt data_dir=$(DEMO_DATA) \
-		out=conf/strategy/$(DEMO_STRATEGY).yaml
+		out=conf/strategy/$(DEMO_STRATEGY).yaml report_dir=docs/calibration
 	mkdir -p $(dir $(DEMO_CKPT)) && cp $(DEMO_RUN)/policy.pt $(DEMO_CKPT)
 
 reproduce: $(STAMP)

@@ -14,6 +14,7 @@ xi: 1.0e-6
 seed: 0
 threads: 2
 out: ${hydra:runtime.output_dir}/tdhd_calibrated.yaml
+report_dir: null            # where <name>.json and <name>.png go (null: beside out)
 hydra:
   job:
     chdir: false

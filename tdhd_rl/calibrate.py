@@ -7,7 +7,7 @@ every chunk, takes the ``quantile`` of each rule's statistic over steps ``1 <= i
 (:func:`~tdhd_rl.transforms.calibrate_thresholds`) and writes a strategy YAML that
 ``python -m tdhd_rl.evaluate strategy=<name>`` uses (put it in ``conf/strategy/``). It prints
 the executed lengths the rule would pick on the same chunks, and plots their histogram and the
-divergence quantiles beside the YAML.
+divergence quantiles (``<name>.json`` and ``<name>.png`` beside the YAML, or in ``report_dir``).
 """
 from __future__ import annotations
 
@@ -113,13 +113,15 @@ def calibrate(cfg: dict) -> dict:
     }
     _write_atomic(out, header + OmegaConf.to_yaml(OmegaConf.create(strategy)))
     lengths = exec_len.numpy()
-    _plot(out.with_suffix(".png"), divergence.numpy(), lengths, thresholds, cfg["s_max"])
+    report = Path(cfg["report_dir"]) / out.stem if cfg.get("report_dir") else out.with_suffix("")
+    report.parent.mkdir(parents=True, exist_ok=True)
+    _plot(report.with_suffix(".png"), divergence.numpy(), lengths, thresholds, cfg["s_max"])
     summary = {
         **strategy, "strategy_file": str(out), "observations": len(divergence),
         "mean_exec_len": float(lengths.mean()),
         "exec_len_fraction": {int(s): float((lengths == s).mean()) for s in np.unique(lengths)},
     }
-    _write_atomic(out.with_suffix(".json"), json.dumps(summary, indent=2))
+    _write_atomic(report.with_suffix(".json"), json.dumps(summary, indent=2))
     log.info("wrote %s: theta_abs=%.4g r_thresh=%.4g (mean exec_len %.2f)", out, strategy["theta_abs"],
              strategy["r_thresh"], summary["mean_exec_len"])
     return summary

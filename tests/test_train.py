@@ -119,7 +119,9 @@ def test_calibrate_writes_a_strategy_the_rule_uses(data_dir, tmp_path):
     assert strategy.theta_abs == pytest.approx(summary["theta_abs"]) and strategy.theta_abs > 0
     assert out.with_suffix(".png").stat().st_size > 1000
     # same seed, same thresholds
-    again = calibrate(calibrate_cfg(tmp_path / "run" / "policy.pt", data_dir, tmp_path / "again.yaml"))
+    again = calibrate(calibrate_cfg(tmp_path / "run" / "policy.pt", data_dir, tmp_path / "again.yaml",
+                                    report_dir=str(tmp_path / "reports")))
+    assert (tmp_path / "reports" / "again.json").exists() and (tmp_path / "reports" / "again.png").exists()
     assert again["theta_abs"] == summary["theta_abs"] and again["r_thresh"] == summary["r_thresh"]
 
 
