@@ -150,10 +150,10 @@ def evaluate(cfg: dict) -> dict:
                     step, run = batch[e, t], running[e]
                     nxt = step["next"]
                     run["success"] |= np.array([bool(nxt[keys.SUCCESS, s]) for s in stages])
-                    run["steps"] += int(nxt[keys.EXEC_STEPS])
-                    run["chunks"].append({"env": e, "stage": stages[int(step[keys.STAGE])],
+                    run["chunks"].append({"env": e, "start_step": run["steps"], "stage": stages[int(step[keys.STAGE])],
                                           "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS]),
                                           "divergence": nxt[keys.EXEC_DIVERGENCE].numpy()})
+                    run["steps"] += int(nxt[keys.EXEC_STEPS])
                     if bool(nxt[keys.DONE]):
                         if done_per_env[e] < quota[e]:
                             done_per_env[e] += 1
@@ -210,6 +210,7 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
     success = np.array([[ep[s] for s in stages] for ep in episodes], dtype=bool)
     rates = hierarchical_rates(success, stages)
     exec_by_stage = {s: [c["exec_len"] for c in chunks if c["stage"] == s] for s in stages}
+    longest = getattr(strategy, "s_max", getattr(strategy, "s", None))
     metrics = {
         "strategy": repr(strategy),
         "strategy_name": cfg.get("strategy_name"),  # the conf/strategy choice, when run by Hydra
@@ -219,6 +220,9 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "episodes": len(episodes),
         "rates": {k: {"value": r.value, "successes": r.successes, "trials": r.trials, "ci95": r.interval} for k, r in rates.items()},
         "mean_exec_len": {s: (float(np.mean(v)) if v else None) for s, v in exec_by_stage.items()},
+        # chunks cut below the strategy's longest horizon, per stage (where TDHD truncated;
+        # chunks.csv has each chunk's stage, episode step and length)
+        "truncated_fraction": {s: (float(np.mean([n < longest for n in v])) if v else None) for s, v in exec_by_stage.items()},
         "mean_steps": float(np.mean([ep["steps"] for ep in episodes])) if episodes else None,
         "replans_per_episode": float(np.mean([ep["chunks"] for ep in episodes])) if episodes else None,
         # the recorded episodes of env 0 (MultiViewVideo), with their outcome

@@ -58,17 +58,21 @@ def load_runs(root: str | Path) -> list[dict]:
             rate = Rate(sum(m["rates"][name]["successes"] for m in ms if name in m["rates"]),
                         sum(m["rates"][name]["trials"] for m in ms if name in m["rates"]))
             rates[name] = {"value": rate.value, "successes": rate.successes, "trials": rate.trials, "ci95": rate.interval}
-        lens = defaultdict(list)
+        lens, cut = defaultdict(list), defaultdict(list)
         for m in ms:
             for stage, v in m["mean_exec_len"].items():
                 if v is not None:
                     lens[stage].append(v)
+            for stage, v in (m.get("truncated_fraction") or {}).items():
+                if v is not None:
+                    cut[stage].append(v)
         runs.append({
             "env": env, "checkpoint": checkpoint, "strategy": strategy, "runs": len(ms),
             "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
             "strategy_name": ms[0].get("strategy_name"),
             "episodes": sum(m["episodes"] for m in ms), "rates": rates,
             "mean_exec_len": {s: sum(v) / len(v) for s, v in lens.items()},
+            "truncated_fraction": {s: sum(v) / len(v) for s, v in cut.items()},
         })
     return runs
 
@@ -126,9 +130,10 @@ def summarize(root: str | Path) -> str:
             out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}) (%)", ""]
             out += _table(["method", *stages], rows) + [""]
         out += [f"### All runs{title}", ""]
-        out += _table(["checkpoint", "strategy", "runs", "episodes", "SR_e2e", "mean exec len"], [
+        out += _table(["checkpoint", "strategy", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated"], [
             [r["checkpoint"], r["strategy"], str(r["runs"]), str(r["episodes"]), _cell(r["rates"]["e2e"]),
-             ", ".join(f"{s} {v:.1f}" for s, v in r["mean_exec_len"].items())] for r in env_runs
+             ", ".join(f"{s} {v:.1f}" for s, v in r["mean_exec_len"].items()),
+             ", ".join(f"{s} {100 * v:.0f}%" for s, v in r["truncated_fraction"].items())] for r in env_runs
         ]) + [""]
     return "\n".join(out)
 

@@ -73,11 +73,18 @@ def test_evaluate_app_writes_the_tables(tiny_checkpoint, tmp_path, strategy):
     assert set(metrics["rates"]) == {"reach", "e2e"}
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["rates"]["reach"]["trials"] == 3
-    rows = (tmp_path / "chunks.csv").read_text().splitlines()
-    lens = [int(r.split(",")[3]) for r in rows[1:]]
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "chunks.csv").open()))
+    lens = [int(r["exec_len"]) for r in rows]
     assert lens and all(1 <= n <= (10 if strategy == "tdhd" else 5) for n in lens)
+    first = [r for r in rows if r["episode"] == "0"]
+    # each chunk starts where the previous one's executed steps ended
+    assert [int(r["start_step"]) for r in first] == [sum(int(p["steps"]) for p in first[:i]) for i in range(len(first))]
+    truncated = metrics["truncated_fraction"]["reach"]
+    assert truncated == pytest.approx(sum(n < (10 if strategy == "tdhd" else 5) for n in lens) / len(lens))
     if strategy == "fixed_s5":
-        assert set(lens) == {5}
+        assert set(lens) == {5} and truncated == 0.0
     assert "| strategy |" in (tmp_path / "results.md").read_text()
     assert (tmp_path / "exec_len_divergence.png").stat().st_size > 1000
     assert np.load(tmp_path / "divergence.npy").shape == (len(lens), 12)
