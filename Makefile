@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.tdhd_rl-installed
 
-# the demo checkpoint (docs/results.md): data seed 0, training seed 0, 20000 steps of batch 64
+# the demo checkpoint (docs/results.md): data seed 0, training seed 0, 6000 steps of batch 64
 DEMO_DATA ?= data/needle
 DEMO_RUN ?= runs/pi0_needle
 DEMO_CKPT ?= checkpoints/pi0_needle.pt
@@ -39,7 +39,7 @@ test-slow: $(STAMP)
 demo: $(STAMP)
 	rm -rf runs/demo
 	$(BIN)/python -m tdhd_rl.evaluate --multirun checkpoint=$(DEMO_CKPT) strategy=fixed_smax,$(DEMO_STRATEGY) \
-		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo
+		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
 	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md --plot runs/demo/sweep.png
 
 demo-mock: $(STAMP)
@@ -47,19 +47,19 @@ demo-mock: $(STAMP)
 
 train-demo: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect out_dir=$(DEMO_DATA) seed=0
-	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(DEMO_DATA) out_dir=$(DEMO_RUN) seed=0 steps=20000
+	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(DEMO_DATA) out_dir=$(DEMO_RUN) seed=0 steps=6000 augment_shift=4
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(DEMO_RUN)/policy.pt data_dir=$(DEMO_DATA) \
 		out=conf/strategy/$(DEMO_STRATEGY).yaml report_dir=docs/calibration
 	mkdir -p $(dir $(DEMO_CKPT)) && cp $(DEMO_RUN)/policy.pt $(DEMO_CKPT)
 
 reproduce: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect out_dir=$(REPRO)/data seed=0
-	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(REPRO)/data out_dir=$(REPRO)/pi0_needle seed=0 steps=20000
+	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(REPRO)/data out_dir=$(REPRO)/pi0_needle seed=0 steps=6000 augment_shift=4
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(REPRO)/pi0_needle/policy.pt data_dir=$(REPRO)/data \
 		out=$(REPRO)/conf/strategy/tdhd_calibrated.yaml
 	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/pi0_needle/policy.pt \
 		'hydra.searchpath=[file://$(abspath $(REPRO))/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
-		hydra.sweep.dir=$(REPRO)/eval
+		hydra.sweep.dir=$(REPRO)/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
 	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/eval --out $(REPRO)/tables.md --plot $(REPRO)/sweep.png
 
 clean:

@@ -1,4 +1,4 @@
-# python -m tdhd_rl.train [policy=pi0|pi05] [steps=20000] [data_dir=data/needle]
+# python -m tdhd_rl.train [policy=pi0|pi05] [steps=6000] [data_dir=data/needle]
 # Offline behaviour cloning with the flow-matching loss on HDF5 demonstrations (docs/training.md).
 defaults:
   - policy: pi0
@@ -8,7 +8,7 @@ data_dir: data/needle
 tasks: [needle_reach, needle_pick, needle_regrasp]
 out_dir: runs/${policy.variant}_needle
 seed: 0
-steps: 20000
+steps: 6000               # 20000 overfits the 240 training episodes (docs/results.md)
 batch_size: 64
 lr: 3.0e-4
 weight_decay: 1.0e-4
@@ -18,6 +18,7 @@ eval_every: 500            # validation loss on the test split (EMA weights)
 ckpt_every: 500            # atomic checkpoints: training state + the policy for evaluation
 log_every: 50
 logger: csv                # torchrl logger: csv, or tensorboard (needs the tensorboard package)
+augment_shift: 4           # random-shift image augmentation [px] (0: off)
 stride: 1                  # keep every stride-th frame of each episode
 storage: memory            # or a folder for a disk-backed memmap storage
 resume: true               # continue the run in out_dir if it has a checkpoint

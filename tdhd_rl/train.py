@@ -20,6 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
+from tdhd_rl import keys
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.envs.language import InstructionTokenizer
 from tdhd_rl.modules import FlowMatchingLoss, compute_stats, make_policy, save_policy
@@ -33,6 +34,9 @@ def validate(cfg: dict) -> None:
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride"):
         if not isinstance(cfg[name], int) or cfg[name] < 1:
             raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
+    shift = cfg.get("augment_shift", 0)
+    if isinstance(shift, bool) or not isinstance(shift, int) or shift < 0:
+        raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {shift!r}.")
     if not 0.0 <= cfg["ema_decay"] < 1.0:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
     if not cfg["lr"] > 0:
@@ -61,6 +65,21 @@ def _save_atomic(obj, path: Path) -> None:
     with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".tmp") as f:
         torch.save(obj, f)
     os.replace(f.name, path)
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """Random-shift augmentation of uint8 images ``[B, C, H, W]``: pad every side by ``pad``
+    pixels (edge replicated) and crop back at a random offset per image (DrQ; the random crop
+    of Diffusion Policy), offsets drawn from ``generator``."""
+    if pad == 0:
+        return images
+    b, _, h, w = images.shape
+    padded = torch.nn.functional.pad(images.float(), (pad, pad, pad, pad), mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, b), generator=generator)
+    rows = (torch.arange(h)[None] + dy[:, None])[:, :, None]  # [B, H, 1]
+    cols = (torch.arange(w)[None] + dx[:, None])[:, None, :]  # [B, 1, W]
+    out = padded.permute(0, 2, 3, 1)[torch.arange(b)[:, None, None], rows, cols]  # [B, H, W, C]
+    return out.permute(0, 3, 1, 2).to(images.dtype)
 
 
 class Trainer:
@@ -156,6 +175,9 @@ class Trainer:
             for group in self.optim.param_groups:
                 group["lr"] = self._lr()
             batch = self.train_set.sample(cfg["batch_size"], generator=self.data_gen)
+            for cam in keys.CAMERAS:
+                if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
+                    batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
             loss = self.loss(batch)["loss"]
             self.optim.zero_grad(set_to_none=True)
             loss.backward()

@@ -23,7 +23,8 @@ def data_dir(tmp_path_factory):
 def cfg(data_dir, out_dir, **overrides):
     base = dict(policy=TINY, data_dir=str(data_dir), tasks=["needle_reach", "needle_pick"], out_dir=str(out_dir),
                 seed=0, steps=6, batch_size=8, lr=1e-3, weight_decay=1e-4, warmup_steps=2, ema_decay=0.9,
-                eval_every=3, ckpt_every=3, log_every=1, stride=1, storage="memory", resume=True, threads=1)
+                eval_every=3, ckpt_every=3, log_every=1, stride=1, storage="memory", resume=True, threads=1,
+                augment_shift=2)
     base.update(overrides)
     return base
 
@@ -150,3 +151,20 @@ def test_tensorboard_logger_or_a_clear_error(data_dir, tmp_path):
     else:
         Trainer(config).run()
         assert list(tmp_path.rglob("events.out.tfevents*"))
+
+
+def test_random_shift_moves_each_image_within_the_pad():
+    from tdhd_rl.train import random_shift
+
+    images = torch.randint(0, 255, (16, 3, 12, 10), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    out = random_shift(images, 2, torch.Generator().manual_seed(1))
+    assert out.shape == images.shape and out.dtype == torch.uint8
+    padded = torch.nn.functional.pad(images.float(), (2, 2, 2, 2), mode="replicate")
+    for b in range(16):  # every output is a crop of its own padded image at some offset in [0, 4]^2
+        crops = [(dy, dx) for dy in range(5) for dx in range(5)
+                 if torch.equal(padded[b, :, dy:dy + 12, dx:dx + 10].to(torch.uint8), out[b])]
+        assert crops, b
+    assert not torch.equal(out, images)  # 16 images: some shift is not (2, 2)
+    assert random_shift(images, 0, torch.Generator()) is images
+    with pytest.raises(ValueError, match="augment_shift must be a non-negative integer"):
+        Trainer(cfg("unused", "unused", augment_shift=-1))
