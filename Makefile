@@ -16,7 +16,7 @@ DEMO_DATA ?= data/needle
 DEMO_RUN ?= runs/pi0_needle
 DEMO_CKPT ?= checkpoints/pi0_needle.pt
 DEMO_STRATEGY ?= tdhd_pi0_needle
-DEMO_EPISODES ?= 20
+DEMO_EPISODES ?= 50
 REPRO ?= runs/reproduce
 
 .PHONY: install test test-slow demo demo-mock train-demo reproduce clean
