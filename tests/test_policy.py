@@ -253,7 +253,8 @@ def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
 
 
 def _draw_in_child(sampler, queue):
-    queue.put(sampler.draw_noise(1, "cpu"))
+    # a plain array: a tensor would travel by shared-memory handle, gone when the child exits
+    queue.put(sampler.draw_noise(1, "cpu").numpy())
 
 
 def test_policy_crosses_into_a_spawned_process():
@@ -269,4 +270,4 @@ def test_policy_crosses_into_a_spawned_process():
     noise = queue.get(timeout=60)
     child.join(timeout=60)
     assert child.exitcode == 0
-    torch.testing.assert_close(noise, policy.sampler.draw_noise(1, "cpu"))  # the same next draw
+    torch.testing.assert_close(torch.from_numpy(noise), policy.sampler.draw_noise(1, "cpu"))  # the same next draw
