@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import hydra
@@ -23,6 +21,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.modules import load_policy
 from tdhd_rl.transforms import calibrate_thresholds, samples_divergence, select_horizon, validate_rule_parameters
@@ -44,13 +43,6 @@ def validate(cfg: dict) -> None:
         raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        f.write(text)
-    os.replace(f.name, path)
-
-
 def _plot(path: Path, divergence: np.ndarray, exec_len: np.ndarray, thresholds: dict, s_max: int) -> None:
     import matplotlib
 
@@ -68,9 +60,8 @@ def _plot(path: Path, divergence: np.ndarray, exec_len: np.ndarray, thresholds: 
     axes[1].hist(exec_len, bins=range(1, s_max + 2), color="tab:orange")
     axes[1].set(title=f"executed length the rule picks (mean {exec_len.mean():.1f})", xlabel="s*", ylabel="chunks")
     fig.tight_layout()
-    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".png") as f:
-        fig.savefig(f, format="png", dpi=110)
-    os.replace(f.name, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
 
 
@@ -111,17 +102,16 @@ def calibrate(cfg: dict) -> dict:
         "r_thresh": float(f"{thresholds['r_thresh']:.6g}"),
         "s_min": cfg["s_min"], "s_max": cfg["s_max"], "xi": cfg["xi"], "num_samples": 2,
     }
-    _write_atomic(out, header + OmegaConf.to_yaml(OmegaConf.create(strategy)))
+    write_text_atomic(out, header + OmegaConf.to_yaml(OmegaConf.create(strategy)))
     lengths = exec_len.numpy()
     report = Path(cfg["report_dir"]) / out.stem if cfg.get("report_dir") else out.with_suffix("")
-    report.parent.mkdir(parents=True, exist_ok=True)
     _plot(report.with_suffix(".png"), divergence.numpy(), lengths, thresholds, cfg["s_max"])
     summary = {
         **strategy, "strategy_file": str(out), "observations": len(divergence),
         "mean_exec_len": float(lengths.mean()),
         "exec_len_fraction": {int(s): float((lengths == s).mean()) for s in np.unique(lengths)},
     }
-    _write_atomic(report.with_suffix(".json"), json.dumps(summary, indent=2))
+    write_text_atomic(report.with_suffix(".json"), json.dumps(summary, indent=2))
     log.info("wrote %s: theta_abs=%.4g r_thresh=%.4g (mean exec_len %.2f)", out, strategy["theta_abs"],
              strategy["r_thresh"], summary["mean_exec_len"])
     return summary

@@ -12,8 +12,6 @@ import csv
 import functools
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import hydra
@@ -26,18 +24,13 @@ from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 from tqdm import tqdm
 
 from tdhd_rl import keys
+from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
 from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo, UnnormalizeChunk
 
 log = logging.getLogger(__name__)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        f.write(text)
-    os.replace(f.name, path)
 
 
 def validate(cfg: dict) -> None:
@@ -101,17 +94,18 @@ def make_collector(cfg: dict, policy, strategy, makers):
     a batch reshapes to ``[env, chunk]``."""
     n_envs, frames = cfg["num_envs"], cfg["num_envs"] * cfg["chunks_per_batch"]
     if cfg.get("collector", "single") == "multi_sync":
+        threads = max(1, int(cfg["threads"]) // n_envs)
         workers = [
             functools.partial(_worker_env, **maker.keywords, name=maker.args[0], strategy_cfg=cfg["strategy"],
                               horizon=policy.config.horizon, hold_steps=cfg["hold_steps"],
                               # its own copy of the statistics: the collector ships the policy's
                               # tensors to the workers separately
                               unnormalizer=UnnormalizeChunk(copy.deepcopy(policy.action_normalizer)),
-                              threads=max(1, int(cfg["threads"]) // n_envs))
+                              threads=threads)
             for maker in makers
         ]
         return MultiSyncCollector(workers, policy, frames_per_batch=frames, total_frames=-1, cat_results="stack",
-                                  num_sub_threads=max(1, int(cfg["threads"]) // n_envs),
+                                  num_sub_threads=threads,
                                   auto_register_policy_transforms=False)
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
     env = TransformedEnv(
@@ -192,9 +186,8 @@ def plot(out: Path, stages, chunks: list[dict]) -> None:
         if ax.get_legend_handles_labels()[0]:
             ax.legend()
     fig.tight_layout()
-    with tempfile.NamedTemporaryFile(dir=out, delete=False, suffix=".png") as f:
-        fig.savefig(f, format="png", dpi=110)
-    os.replace(f.name, out / "exec_len_divergence.png")
+    with atomic_path(out / "exec_len_divergence.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
 
 
@@ -202,9 +195,8 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
     out = Path(cfg["out_dir"])
     out.mkdir(parents=True, exist_ok=True)
     if chunks:
-        with tempfile.NamedTemporaryFile(dir=out, delete=False, suffix=".npy") as f:
-            np.save(f, np.stack([c["divergence"] for c in chunks]))  # [chunks, H], the rows of chunks.csv
-        os.replace(f.name, out / "divergence.npy")
+        with atomic_path(out / "divergence.npy") as tmp:
+            np.save(tmp, np.stack([c["divergence"] for c in chunks]))  # [chunks, H], the rows of chunks.csv
         plot(out, stages, chunks)
         chunks = [{k: v for k, v in c.items() if k != "divergence"} for c in chunks]
     success = np.array([[ep[s] for s in stages] for ep in episodes], dtype=bool)
@@ -229,18 +221,17 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "videos": {f"videos/env0_episode{ep['env_episode']}.gif": {s: ep[s] for s in stages}
                    for ep in episodes if ep["env"] == 0 and (out / "videos" / f"env0_episode{ep['env_episode']}.gif").exists()},
     }
-    _write_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
+    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2))
     for name, rows in (("episodes.csv", episodes), ("chunks.csv", chunks)):
         if rows:
-            with tempfile.NamedTemporaryFile("w", dir=out, delete=False, suffix=".tmp", newline="") as f:
+            with atomic_path(out / name) as tmp, tmp.open("w", newline="") as f:
                 writer = csv.DictWriter(f, fieldnames=list(rows[0]))
                 writer.writeheader()
                 writer.writerows(rows)
-            os.replace(f.name, out / name)
     header = "| strategy | " + " | ".join(rates) + " | mean exec len |"
     row = f"| {metrics['strategy']} | " + " | ".join(str(r) for r in rates.values()) + " | " + ", ".join(
         f"{s} {v:.1f}" for s, v in metrics["mean_exec_len"].items() if v is not None) + " |"
-    _write_atomic(out / "results.md", header + "\n|" + "---|" * (len(rates) + 2) + "\n" + row + "\n")
+    write_text_atomic(out / "results.md", header + "\n|" + "---|" * (len(rates) + 2) + "\n" + row + "\n")
     log.info("%s", row)
     return metrics
 

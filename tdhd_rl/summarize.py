@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 
+from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.metrics import Rate
 
 __all__ = ["load_runs", "plot_sweep", "summarize"]
@@ -174,10 +173,8 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
         ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".png") as f:
-        fig.savefig(f, format="png", dpi=110)
-    os.replace(f.name, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return path
 
@@ -193,10 +190,7 @@ def main(argv=None) -> None:
         plot_sweep(args.root, args.plot)
     print(table)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-            f.write(table)
-        os.replace(f.name, args.out)
+        write_text_atomic(args.out, table)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,6 @@
 """Multi-view episode videos: a transform that records chosen episodes of one env as GIFs."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +9,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from tdhd_rl import keys
+from tdhd_rl._io import atomic_path
 from tdhd_rl._validation import check_int
 
 __all__ = ["MultiViewVideo", "tile_views"]
@@ -111,12 +110,9 @@ class MultiViewVideo(Transform):
         if self._frames:
             import imageio.v3 as iio
 
-            self.out_dir.mkdir(parents=True, exist_ok=True)
             path = self.out_dir / f"{self.prefix}{self._count - 1}.gif"
-            with tempfile.NamedTemporaryFile(dir=self.out_dir, delete=False, suffix=".gif") as f:
-                pass
-            iio.imwrite(f.name, np.stack(self._frames), duration=1000.0 * self.every / 30.0, loop=0)
-            os.replace(f.name, path)
+            with atomic_path(path) as tmp:
+                iio.imwrite(tmp, np.stack(self._frames), duration=1000.0 * self.every / 30.0, loop=0)
             self.written.append(path)
         self._frames, self._recording = [], False
 
