@@ -7,6 +7,10 @@ train_fraction: 0.8         # the first 80% of episode indices are "train", the 
 out_dir: data/${suite}
 image_size: [64, 64]        # (height, width) of every camera
 seed: 0                     # episode i of task j, attempt a uses seed + 10000 j + 1000 a + i
+perturb:                    # demonstrations with recoveries (tdhd_rl.envs.PerturbedExpert, DART-style)
+  rate: 0.0                 # per step and open-jawed arm: probability of a one-step target offset
+  scale: 0.003              # offset std [m] (sideways; upward only), limited by the safety filter
+  start_steps: 0            # offset every open-jawed arm in the first steps (varied start states)
 max_attempts: 5             # attempts per episode before giving up on it
 workers: 2                  # parallel processes (spawned)
 export_lerobot: null        # a folder: also export each split as a torchrl LeRobot cache

@@ -35,7 +35,7 @@ def episode_seed(cfg, task_index: int, attempt: int, index: int) -> int:
 def collect_one(job: tuple) -> dict:
     """Record episode ``index`` of ``task``: expert attempts until one succeeds (worker side)."""
     from tdhd_rl.data import episode_from_rollout, write_episode
-    from tdhd_rl.envs import make_env, make_expert
+    from tdhd_rl.envs import PerturbedExpert, make_env, make_expert
 
     cfg, task_index, task, index = job
     torch.set_num_threads(1)
@@ -46,7 +46,10 @@ def collect_one(job: tuple) -> dict:
     for attempt in range(int(cfg["max_attempts"])):
         seed = episode_seed(cfg, task_index, attempt, index)
         env.set_seed(seed)
-        rollout = env.rollout(env.max_steps, expert)
+        policy = expert
+        if cfg["perturb"]["rate"] > 0 or cfg["perturb"]["start_steps"] > 0:
+            policy = PerturbedExpert(expert, seed=seed, **cfg["perturb"])
+        rollout = env.rollout(env.max_steps, policy)
         if bool(rollout["next", keys.SUCCESS, env.stages[-1]].any()):
             episode = episode_from_rollout(rollout, env.stages)
             split = "train" if index < round(cfg["train_fraction"] * cfg["episodes_per_task"]) else "test"
@@ -54,7 +57,9 @@ def collect_one(job: tuple) -> dict:
                 episode_path(Path(cfg["out_dir"]), task, index),
                 episode,
                 attrs=dict(task=task, suite=cfg["suite"], seed=seed, split=split, episode=index,
-                           instruction=episode["language_instruction"][0], stages=list(env.stages)),
+                           instruction=episode["language_instruction"][0], stages=list(env.stages),
+                           perturb_rate=cfg["perturb"]["rate"], perturb_scale=cfg["perturb"]["scale"],
+                           perturb_start_steps=cfg["perturb"]["start_steps"]),
             )
             return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
@@ -88,6 +93,15 @@ def validate(cfg) -> None:
         raise ValueError(f"train_fraction must be in [0, 1], got {cfg['train_fraction']!r}.")
     if not isinstance(cfg["workers"], int) or cfg["workers"] < 1:
         raise ValueError(f"workers must be a positive integer, got {cfg['workers']!r}.")
+    perturb = cfg.get("perturb") or {}
+    cfg["perturb"] = {"rate": float(perturb.get("rate", 0.0)), "scale": float(perturb.get("scale", 0.0)),
+                      "start_steps": perturb.get("start_steps", 0)}
+    if isinstance(cfg["perturb"]["start_steps"], bool) or not isinstance(cfg["perturb"]["start_steps"], int) or cfg["perturb"]["start_steps"] < 0:
+        raise ValueError(f"perturb.start_steps must be a non-negative integer, got {cfg['perturb']['start_steps']!r}.")
+    if not 0.0 <= cfg["perturb"]["rate"] <= 1.0:
+        raise ValueError(f"perturb.rate must be in [0, 1], got {cfg['perturb']['rate']!r}.")
+    if not 0.0 <= cfg["perturb"]["scale"] <= 0.05:
+        raise ValueError(f"perturb.scale must be in [0, 0.05] m, got {cfg['perturb']['scale']!r}.")
     if not isinstance(cfg["max_attempts"], int) or not 1 <= cfg["max_attempts"] <= 10:
         raise ValueError(f"max_attempts must be an integer in [1, 10], got {cfg['max_attempts']!r}.")
 

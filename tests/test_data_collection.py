@@ -112,7 +112,30 @@ def test_same_seed_same_episode(tmp_path):
     assert torch.equal(a[keys.ACTION], b[keys.ACTION])
 
 
+def test_perturbed_demonstrations_keep_the_expert_label(tmp_path):
+    # DART-style: the env executes offset targets, the file's /action is the expert's own
+    # action and /applied_action what was executed; a pick then starts off the reach's end
+    perturb = dict(rate=0.1, scale=0.003, start_steps=2)
+    run(small_cfg(tmp_path / "p", tasks=["needle_pick"], episodes_per_task=1, perturb=perturb))
+    run(small_cfg(tmp_path / "c", tasks=["needle_pick"], episodes_per_task=1))
+    p = read_episode(tmp_path / "p" / "needle_pick" / "episode_0.hdf5")
+    c = read_episode(tmp_path / "c" / "needle_pick" / "episode_0.hdf5")
+    assert "applied_action" not in c.keys()
+    offset = (p["applied_action"] - p[keys.ACTION]).view(-1, 2, 7)[..., :3]
+    moved = offset.norm(dim=-1) > 0
+    assert bool(moved[:2].any(-1).all())  # every step of the start burst
+    assert bool((offset[..., 2] >= 0).all())  # never into the pad
+    jaw_cmd = p[keys.ACTION].view(-1, 2, 7)[..., 6]
+    assert not bool((moved & (jaw_cmd < 0.25)).any())  # arms that hold are left alone
+    assert p.shape[0] > c.shape[0]  # the expert had to recover
+    meta = p.get_non_tensor("meta")
+    assert meta["perturb_rate"] == 0.1 and meta["perturb_start_steps"] == 2
+
+
 @pytest.mark.parametrize("overrides, match", [
+    (dict(perturb=dict(rate=1.5)), "perturb.rate"),
+    (dict(perturb=dict(rate=0.1, scale=-1.0)), "perturb.scale"),
+    (dict(perturb=dict(start_steps=-2)), "perturb.start_steps"),
     (dict(episodes_per_task=0), "episodes_per_task"),
     (dict(train_fraction=1.5), "train_fraction"),
     (dict(tasks=["needle_sew"]), "needle_sew"),

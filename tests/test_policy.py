@@ -185,6 +185,34 @@ class TestBadInputs:
             PolicyConfig(**{field: value})
 
 
+def test_spatial_softmax_finds_the_peak():
+    from tdhd_rl.modules.prefix_encoder import SpatialSoftmax
+
+    kp = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        kp.heat.weight.fill_(1.0)
+        kp.heat.bias.zero_()
+        kp.log_temperature.fill_(-3.0)  # sharp
+    features = torch.zeros(1, 1, 9, 9)
+    features[0, 0, 6, 2] = 10.0  # row 6 (y), column 2 (x) of a 9 x 9 map over [-1, 1]
+    torch.testing.assert_close(kp(features)[0, 0], torch.tensor([-0.5, 0.5]), atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("variant", ["pi0", "pi05"])
+def test_keypoint_tokens(variant, tmp_path):
+    policy = make_policy({**TINY, "variant": variant, "keypoints_per_view": 3}, seed=0)
+    plain = make_policy({**TINY, "variant": variant}, seed=0)
+    assert policy.encoder.num_prefix_tokens == plain.encoder.num_prefix_tokens + 3 * len(keys.CAMERAS)
+    out = policy(observations())
+    assert out[keys.SAMPLES].shape == (3, 2, 8, 14)
+    obs = observations()
+    obs[keys.NOISE_IN] = torch.randn(3, 2, 8, 14)
+    restored = load_policy(save_policy(policy, tmp_path / "kp.pt"))
+    assert torch.equal(restored(obs.clone())[keys.SAMPLES], policy(obs.clone())[keys.SAMPLES])
+    with pytest.raises(ValueError, match="keypoints_per_view"):
+        PolicyConfig(keypoints_per_view=-1)
+
+
 @pytest.mark.parametrize("name", ["pi0", "pi05"])
 def test_hydra_policy_configs(name):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):

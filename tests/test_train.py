@@ -41,6 +41,22 @@ def test_dataset_chunks_with_padding(data_dir):
     assert last == 7
 
 
+def test_several_dataset_folders_are_pooled(data_dir, tmp_path):
+    other = tmp_path / "more"
+    collect(dict(suite="needle", tasks=["needle_pick"], episodes_per_task=1, train_fraction=1.0, out_dir=str(other),
+                 image_size=[16, 16], seed=500, max_attempts=3, workers=1, perturb=dict(rate=0.1, scale=0.003)))
+    files = episode_files([data_dir, other], ["needle_pick"], "train")
+    assert files == episode_files(data_dir, ["needle_pick"], "train") + [other / "needle_pick" / "episode_0.hdf5"]
+    with pytest.raises(ValueError, match="empty list"):
+        episode_files([], ["needle_pick"], "train")
+    pooled = cfg(data_dir, tmp_path / "run", tasks=["needle_pick"], steps=2)
+    pooled["data_dir"] = [str(data_dir), str(other)]
+    trainer = Trainer(pooled)
+    assert len(trainer.train_set.buffer) > len(EpisodeDataset(episode_files(data_dir, ["needle_pick"], "train"), 8).buffer)
+    result = trainer.run()
+    assert result["step"] == 2
+
+
 def test_training_runs_logs_and_checkpoints(data_dir, tmp_path):
     result = Trainer(cfg(data_dir, tmp_path)).run()
     assert result["step"] == 6 and "val_loss" in result

@@ -25,10 +25,16 @@ INSTRUCTION_ID = ("policy", "instruction_id")  #: int64 index into ``EpisodeData
 _KEEP = [*(keys.camera_key(c) for c in keys.CAMERAS), keys.STATE, keys.CHUNK, keys.ACTION_IS_PAD]
 
 
-def episode_files(root: str | Path, tasks, split: str | None) -> list[Path]:
-    """The episode files of ``tasks`` under ``root`` whose split attribute is ``split`` (all if None)."""
+def episode_files(root, tasks, split: str | None) -> list[Path]:
+    """The episode files of ``tasks`` under ``root`` (a folder, or a list of folders whose
+    episodes are pooled) whose split attribute is ``split`` (all if None)."""
     import h5py
 
+    if not isinstance(root, (str, Path)):
+        roots = list(root)
+        if not roots:
+            raise ValueError("data_dir: got an empty list of dataset folders.")
+        return [path for r in roots for path in episode_files(r, tasks, split)]
     files = []
     for task in tasks:
         folder = Path(root) / task

@@ -10,7 +10,8 @@ Layout (``T`` steps; observation ``t`` precedes action ``t``, as in ALOHA's reco
 /observations/tcp_pose       (T, 12) float32
 /observations/instrument     (T, 4) float32: the four instrument motor readings
 /observations/stage          (T,) int64
-/action                      (T, 14) float32 (tdhd_rl.envs.ACTION_LAYOUT)
+/action                      (T, 14) float32 (tdhd_rl.envs.ACTION_LAYOUT): the expert's action
+/applied_action              (T, 14) float32: what the env executed, when it differs (perturb.rate > 0)
 /timestamps                  (T,) float64 [s], 30 Hz
 /success/<stage>             (T,) bool: the stage's predicate after action t
 /language_instruction        (T,) utf-8 strings
@@ -52,6 +53,9 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
     joint_pos = obs["joint_pos"].numpy()
     instrument = obs["instrument"].numpy()
     texts = rollout[keys.INSTRUCTION]
+    # a perturbed expert (tdhd_rl.envs.PerturbedExpert) keeps its own action as the label
+    applied = rollout[keys.ACTION]
+    label = rollout.get(("expert", "action"), applied)
     texts = [texts] * rollout.shape[0] if isinstance(texts, str) else list(texts)
     return {
         "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS},
@@ -61,7 +65,8 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
         "tcp_pose": obs["tcp_pose"].numpy().astype(np.float32),
         "instrument": instrument.astype(np.float32),
         "stage": obs["stage"].numpy().astype(np.int64),
-        "action": rollout[keys.ACTION].numpy().astype(np.float32),
+        "action": label.numpy().astype(np.float32),
+        "applied_action": None if label is applied else applied.numpy().astype(np.float32),
         "success": {s: rollout["next", keys.SUCCESS, s].reshape(-1).numpy().astype(bool) for s in stages},
         "language_instruction": texts,
     }
@@ -85,6 +90,8 @@ def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 
             for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
                 obs.create_dataset(name, data=episode[name])
             f.create_dataset("action", data=episode["action"])
+            if episode.get("applied_action") is not None:
+                f.create_dataset("applied_action", data=episode["applied_action"])
             f.create_dataset("timestamps", data=np.arange(T, dtype=np.float64) / fps)
             for stage, flags in episode["success"].items():
                 f.create_dataset(f"success/{stage}", data=flags)
@@ -127,6 +134,8 @@ def read_episode(path: str | Path) -> TensorDict:
                 td[key] = torch.from_numpy(obs[name][()])
             td[(keys.OBSERVATION, "qpos")] = torch.from_numpy(obs["qpos"][()])
             td[keys.ACTION] = torch.from_numpy(f["action"][()])
+            if "applied_action" in f:
+                td["applied_action"] = torch.from_numpy(f["applied_action"][()])
             td["timestamps"] = torch.from_numpy(f["timestamps"][()])
             for stage in f["success"]:
                 td[("next", keys.SUCCESS, stage)] = torch.from_numpy(f["success"][stage][()]).unsqueeze(-1)

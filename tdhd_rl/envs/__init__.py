@@ -6,7 +6,7 @@
 """
 from __future__ import annotations
 
-from tdhd_rl.envs.experts import expert_action, make_expert
+from tdhd_rl.envs.experts import EXPERT_ACTION, PerturbedExpert, expert_action, make_expert
 from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT, Disturbances, Randomization, SurgicalEnv
 from tdhd_rl.envs.tasks import TASKS
 

@@ -19,7 +19,7 @@ from tdhd_rl import keys
 from tdhd_rl.envs.geometry import quat_rotate, tool_rotvec
 from tdhd_rl.envs.scene import tool_orientation
 
-__all__ = ["JAW_CLOSED", "JAW_OPEN", "STYLE", "expert_action", "make_expert"]
+__all__ = ["EXPERT_ACTION", "JAW_CLOSED", "JAW_OPEN", "STYLE", "PerturbedExpert", "expert_action", "make_expert"]
 
 JAW_OPEN = 0.55
 JAW_CLOSED = 0.0
@@ -159,3 +159,57 @@ def make_expert(env) -> ScriptedExpert:
             "make_expert needs the privileged state: build the env with make_env(name, privileged=True)."
         )
     return ScriptedExpert(list(spec[keys.PRIVILEGED].keys()))
+
+
+#: where :class:`PerturbedExpert` keeps the expert's own (unperturbed) action: the label
+EXPERT_ACTION = ("expert", "action")
+
+
+class PerturbedExpert(TensorDictModuleBase):
+    """Demonstrations with recoveries (DART, Laskey et al. 2017, in its impulse form): the env
+    executes the expert's action with, now and then, a one-step offset of an open-jawed arm's
+    TCP target, and the expert's own action is kept at ``("expert", "action")`` as the label.
+
+    The expert plans from the setpoint, so after an offset it steers back: the recorded
+    episode shows states off the expert's path with the actions that correct them, which a
+    policy trained on clean demonstrations never sees. Offsets: each step, with probability
+    ``rate`` per arm whose jaw is commanded open, ``N(0, scale)`` sideways and ``|N(0, scale)|``
+    upward (never into the pad); arms holding something are left alone; during the first
+    ``start_steps`` steps of an episode every open-jawed arm is offset (a subtask then also
+    starts off the point its predecessor's expert left, as it does after a policy's reach).
+    The env's safety filter limits each jump as it limits any command. Use one instance per
+    episode (it counts steps from its construction).
+    """
+
+    def __init__(self, expert: ScriptedExpert, *, rate: float, scale: float, seed: int, start_steps: int = 0):
+        super().__init__()
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"perturbation rate must be in [0, 1], got {rate!r}.")
+        if not scale >= 0.0:
+            raise ValueError(f"perturbation scale must be non-negative [m], got {scale!r}.")
+        if isinstance(start_steps, bool) or not isinstance(start_steps, int) or start_steps < 0:
+            raise ValueError(f"start_steps must be a non-negative integer, got {start_steps!r}.")
+        self.expert, self.rate, self.scale, self.start_steps = expert, float(rate), float(scale), start_steps
+        self.steps = 0
+        self.rng = np.random.default_rng(seed)
+        self.in_keys = list(expert.in_keys)
+        self.out_keys = [keys.ACTION, EXPERT_ACTION]
+        self.count = 0  #: offsets applied so far
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.expert(tensordict)
+        label = tensordict.get(keys.ACTION)
+        applied = label.clone()
+        flat = applied.reshape(-1, 14)
+        rate = 1.0 if self.steps < self.start_steps else self.rate
+        self.steps += 1
+        for row in flat:
+            for arm in range(2):
+                if float(row[7 * arm + 6]) > 0.5 * JAW_OPEN and self.rng.random() < rate:
+                    offset = self.rng.normal(0.0, self.scale, 3)
+                    offset[2] = abs(offset[2])
+                    row[7 * arm: 7 * arm + 3] += torch.as_tensor(offset, dtype=row.dtype)
+                    self.count += 1
+        tensordict.set(EXPERT_ACTION, label)
+        tensordict.set(keys.ACTION, flat.reshape(label.shape))
+        return tensordict

@@ -31,6 +31,7 @@ class PolicyConfig:
     state_dim: int = 28
     horizon: int = 50  #: H, actions per chunk
     tokens_per_view: int = 16  #: image tokens per camera (adaptive pooling to a square grid)
+    keypoints_per_view: int = 0  #: extra tokens per camera: spatial-softmax keypoints of the stem's last feature map
     stem_channels: tuple[int, ...] = (16, 32, 64)  #: conv stem, one stride-2 conv per entry
     width: int = 256  #: prefix encoder width
     mlp_ratio: int = 4
@@ -62,6 +63,8 @@ class PolicyConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
+        if isinstance(self.keypoints_per_view, bool) or not isinstance(self.keypoints_per_view, int) or self.keypoints_per_view < 0:
+            raise ValueError(f"keypoints_per_view must be a non-negative integer, got {self.keypoints_per_view!r}.")
         side = round(self.tokens_per_view ** 0.5)
         if side * side != self.tokens_per_view:
             raise ValueError(f"tokens_per_view must be a square number (a pooled grid), got {self.tokens_per_view}.")

@@ -12,17 +12,39 @@ from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import EncoderLayer, PrefixKV
 from tdhd_rl.modules.normalization import Normalizer
 
-__all__ = ["KV_CACHE", "PREFIX_MASK", "NORM_STATE", "ConvStem", "PrefixEncoder", "instruction_texts"]
+__all__ = ["KV_CACHE", "PREFIX_MASK", "NORM_STATE", "ConvStem", "SpatialSoftmax", "PrefixEncoder", "instruction_texts"]
 
 KV_CACHE = ("policy", "prefix_kv")  #: [*B, L, 2, heads, T_p, head_dim]: keys and values of every layer
 PREFIX_MASK = ("policy", "prefix_mask")  #: [*B, T_p] bool: valid prefix tokens
 NORM_STATE = ("policy", "state")  #: [*B, state_dim]: normalized proprioception
 
 
-class ConvStem(nn.Module):
-    """A small conv stem trained from scratch: stride-2 convs, then pooling to a token grid."""
+class SpatialSoftmax(nn.Module):
+    """Keypoints of a feature map (Levine et al. 2016; robomimic's ``SpatialSoftmax``): a 1x1
+    conv to ``num_kp`` heat maps, a softmax over each map (learned temperature), and the
+    expected image coordinates in [-1, 1]. Sub-cell precise where average pooling is not."""
 
-    def __init__(self, channels: tuple[int, ...], width: int, tokens: int):
+    def __init__(self, channels: int, num_kp: int):
+        super().__init__()
+        self.heat = nn.Conv2d(channels, num_kp, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """``[N, C, h, w]`` -> ``[N, num_kp, 2]`` (x, y)."""
+        heat = self.heat(features)
+        n, k, h, w = heat.shape
+        weights = torch.softmax(heat.flatten(2) / self.log_temperature.exp(), dim=-1).view(n, k, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, device=heat.device, dtype=heat.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=heat.device, dtype=heat.dtype)
+        return torch.stack([(weights.sum(2) * xs).sum(-1), (weights.sum(3) * ys).sum(-1)], dim=-1)
+
+
+class ConvStem(nn.Module):
+    """A small conv stem trained from scratch: stride-2 convs, then pooling to a token grid, and
+    (``keypoints > 0``) one token per spatial-softmax keypoint: its coordinates through a linear
+    map plus a learned embedding of which keypoint it is."""
+
+    def __init__(self, channels: tuple[int, ...], width: int, tokens: int, keypoints: int = 0):
         super().__init__()
         layers, c_in = [], 3
         for c in channels:
@@ -31,11 +53,18 @@ class ConvStem(nn.Module):
         self.body = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(round(tokens ** 0.5))
         self.proj = nn.Linear(c_in, width)
+        self.keypoints = SpatialSoftmax(c_in, keypoints) if keypoints else None
+        if keypoints:
+            self.kp_proj = nn.Linear(2, width)
+            self.kp_embed = nn.Parameter(torch.randn(keypoints, width) * 0.02)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        """uint8 ``[N, 3, H, W]`` -> ``[N, tokens, width]``."""
-        x = image.float() / 127.5 - 1.0
-        return self.proj(self.pool(self.body(x)).flatten(2).transpose(1, 2))
+        """uint8 ``[N, 3, H, W]`` -> ``[N, tokens + keypoints, width]``."""
+        x = self.body(image.float() / 127.5 - 1.0)
+        tokens = self.proj(self.pool(x).flatten(2).transpose(1, 2))
+        if self.keypoints is None:
+            return tokens
+        return torch.cat([tokens, self.kp_proj(self.keypoints(x)) + self.kp_embed], dim=1)
 
 
 def instruction_texts(tensordict: TensorDictBase, key=keys.INSTRUCTION) -> list[str]:
@@ -83,8 +112,9 @@ class PrefixEncoder(TensorDictModuleBase):
         self.state_normalizer = state_normalizer
         self.in_keys = [keys.camera_key(c) for c in cfg.cameras] + [keys.INSTRUCTION, keys.STATE]
         self.out_keys = [KV_CACHE, PREFIX_MASK, NORM_STATE]
-        self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view)
-        self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), cfg.tokens_per_view, cfg.width))
+        self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view, cfg.keypoints_per_view)
+        self.image_tokens = cfg.tokens_per_view + cfg.keypoints_per_view  #: per view
+        self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), self.image_tokens, cfg.width))
         self.text_embed = nn.Embedding(tokenizer.vocab_size, cfg.width)
         self.text_pos = nn.Parameter(torch.zeros(cfg.max_text_tokens, cfg.width))
         if cfg.variant == "pi05":
@@ -103,7 +133,7 @@ class PrefixEncoder(TensorDictModuleBase):
     @property
     def num_prefix_tokens(self) -> int:
         cfg = self.config
-        return len(cfg.cameras) * cfg.tokens_per_view + cfg.max_text_tokens + (cfg.state_dim if cfg.variant == "pi05" else 0)
+        return len(cfg.cameras) * self.image_tokens + cfg.max_text_tokens + (cfg.state_dim if cfg.variant == "pi05" else 0)
 
     def _images(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
         cfg, views = self.config, []
@@ -136,7 +166,7 @@ class PrefixEncoder(TensorDictModuleBase):
         ids = torch.stack([torch.from_numpy(self.tokenizer.encode(t, strict=True)) for t in texts]).to(state.device)
         ids = ids[:, : cfg.max_text_tokens]
         parts = [self._images(tensordict, n), self.text_embed(ids) + self.text_pos[: ids.shape[1]]]
-        masks = [torch.ones(n, len(cfg.cameras) * cfg.tokens_per_view, dtype=torch.bool, device=state.device), ids != 0]
+        masks = [torch.ones(n, len(cfg.cameras) * self.image_tokens, dtype=torch.bool, device=state.device), ids != 0]
         norm_state = self.state_normalizer.normalize(state)
         if cfg.variant == "pi05":
             # pi0.5 puts the state in the prompt as discretized tokens (256 bins over [-1, 1])
