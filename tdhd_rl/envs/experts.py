@@ -49,27 +49,29 @@ def _toward(current: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
     return current if dist < 1e-9 else current + delta * (step / dist)
 
 
-def _approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, close: bool):
-    """Hover above ``point``, descend with open jaws, close when there (if ``close``)."""
+def _approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, close: bool,
+              height: float = GRASP_HEIGHT, open_jaw: float = JAW_OPEN):
+    """Hover above ``point``, descend with open jaws to ``height`` above it, close when there
+    (if ``close``)."""
     tcp, quat, jaw = priv[f"tcp_{side}_pos"], priv[f"tcp_{side}_quat"], priv[f"jaw_{side}"]
     # motion is planned from the current setpoint (as a robot reports it), not the measured
     # pose: stepping from the measurement would integrate the tracking error
     setpoint = priv[f"target_{side}_pos"]
     speed = _MAX_SPEED * float(priv["style"][0])
     hover_z = point[2] + float(priv["style"][1])
-    grasp = point + np.array([0.0, 0.0, GRASP_HEIGHT])
+    grasp = point + np.array([0.0, 0.0, height])
     goal_quat = _jaw_quat(side, point, tangent, quat)
     xy_err = float(np.linalg.norm(tcp[:2] - grasp[:2]))
     if float(jaw.mean()) < 0.05:  # closed on nothing: open and start over
-        return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, JAW_OPEN
+        return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, open_jaw
     if xy_err < 0.0008 and tcp[2] < grasp[2] + 0.001:
-        return grasp, goal_quat, (JAW_CLOSED if close else JAW_OPEN)
+        return grasp, goal_quat, (JAW_CLOSED if close else open_jaw)
     if xy_err < 0.0015 or (xy_err < 0.003 and tcp[2] < hover_z - 0.004):
-        # above the wire (or already low and nearly there): descend, correcting sideways
-        return _toward(setpoint, grasp, speed * 0.7), goal_quat, JAW_OPEN
+        # above the target (or already low and nearly there): descend, correcting sideways
+        return _toward(setpoint, grasp, speed * 0.7), goal_quat, open_jaw
     if tcp[2] < hover_z - 0.004:  # too low and off target: up first
-        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, JAW_OPEN
-    return _toward(setpoint, np.array([grasp[0], grasp[1], hover_z]), speed), goal_quat, JAW_OPEN
+        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, open_jaw
+    return _toward(setpoint, np.array([grasp[0], grasp[1], hover_z]), speed), goal_quat, open_jaw
 
 
 def _hold(priv: dict, side: str, pos=None, jaw=None):
@@ -126,6 +128,90 @@ def expert_action(priv: dict, stage: str) -> np.ndarray:
 
 #: every stage an expert knows, by the global id the env reports at ("privileged", "stage_id")
 STAGES = ("reach", "pick", "regrasp")
+#: the stages of each suite, indexed by ("privileged", "stage_id"); the suite by "suite_id"
+SUITES = ("needle", "tissue")
+SUITE_STAGES = {"needle": STAGES, "tissue": ("reach", "lift", "resection")}
+
+#: tissue grasp: TCP height relative to the lesion's top centre, and the grasp point's offset
+#: from the nodule's centre toward its free end (away from the pedicle the scissors cut)
+TISSUE_GRASP_HEIGHT = -0.001
+TISSUE_GRASP_OFFSET = 0.002
+TISSUE_FINAL_LIFT = 0.026  #: [m] TCP rise over the grasp height once the lesion is severed
+
+
+def tissue_expert_action(priv: dict, stage: str) -> np.ndarray:
+    """14-D action for a tissue ``stage`` ("reach", "lift" or "resection").
+
+    Reach and lift: the left grasper comes down over the nodule (jaws across its width),
+    closes, and lifts to the episode's traction height. Resection: the left arm keeps the
+    traction; the scissors go to the first remaining connection, open, and close on it
+    (the scene cuts what lies between the blades at the closure); a missed cut re-opens and
+    closes again; once everything is severed the scissors back off and the left arm lifts the
+    lesion clear.
+    """
+    speed = _MAX_SPEED * float(priv["style"][0])
+    lift = float(priv["style"][2])
+    axis = priv["lesion_axis"]  # the nodule's long axis: jaws and blades close across it
+    grasp_point = priv["grasp_point"]
+    grasped = bool(priv["grasped"][0])
+    right = _hold(priv, "right", jaw=JAW_OPEN)
+    grasp_z = float(grasp_point[2]) + TISSUE_GRASP_HEIGHT
+    if stage == "reach" or (not grasped and stage == "lift"):
+        left = _approach(priv, "left", grasp_point, axis, close=stage == "lift", height=TISSUE_GRASP_HEIGHT)
+    elif stage == "lift":
+        tcp = priv["target_left_pos"]
+        left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + lift]), speed * 0.5), JAW_CLOSED)
+    elif stage == "resection":
+        tcp = priv["target_left_pos"]
+        remaining = int(priv["connections"][0])
+        if not grasped:  # lost the lesion: nothing scripted re-grasps under traction; open and wait
+            left = _hold(priv, "left", jaw=JAW_OPEN)
+        elif remaining:
+            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + lift]), speed * 0.5), JAW_CLOSED)
+        else:
+            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + TISSUE_FINAL_LIFT]), speed * 0.5), JAW_CLOSED)
+        right = _cut(priv, axis, speed) if remaining and grasped else _retreat(priv, speed)
+    else:
+        raise KeyError(f"no tissue expert for stage {stage!r}")
+    out = []
+    for pos, quat, jaw in (left, right):
+        out.extend([*pos, *tool_rotvec(quat), jaw])
+    return np.array(out, dtype=np.float32)
+
+
+def _cut(priv: dict, axis: np.ndarray, speed: float):
+    """Scissors to the first remaining connection: there, close if armed, else (re)open."""
+    target = priv["cut_target"]
+    tcp, setpoint = priv["tcp_right_pos"], priv["target_right_pos"]
+    goal_quat = _jaw_quat("right", target, axis, priv["tcp_right_quat"])
+    armed = bool(priv["scissors_armed"][0])
+    hover_z = float(target[2]) + float(priv["style"][1])
+    xy_err = float(np.linalg.norm(tcp[:2] - target[:2]))
+    z_err = abs(float(tcp[2] - target[2]))
+    blade = float(priv["jaw_right"].mean())
+    if armed and blade < 0.5 and xy_err < 0.003 and z_err < 0.003:
+        return target, goal_quat, JAW_CLOSED  # a closure under way: finish it
+    if xy_err < 0.001 and z_err < 0.001:
+        return target, goal_quat, (JAW_CLOSED if armed and blade > 0.5 else JAW_OPEN)
+    if xy_err < 0.0015 or (xy_err < 0.008 and z_err < 0.003):
+        # above the connection, or beside it at its height (the next one along the pedicle)
+        return _toward(setpoint, target, speed * 0.7), goal_quat, JAW_OPEN
+    if tcp[2] < hover_z - 0.004:
+        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, JAW_OPEN
+    return _toward(setpoint, np.array([target[0], target[1], hover_z]), speed), goal_quat, JAW_OPEN
+
+
+def _retreat(priv: dict, speed: float):
+    setpoint = priv["target_right_pos"]
+    up = np.array([setpoint[0], setpoint[1], max(float(setpoint[2]), float(priv["surface_z"][0]) + 0.05)])
+    return _toward(setpoint, up, speed), priv["tcp_right_quat"], JAW_OPEN
+
+
+def suite_expert_action(priv: dict) -> np.ndarray:
+    """The expert action for the suite and stage the privileged state names."""
+    suite = SUITES[int(priv.get("suite_id", np.zeros(1)).reshape(-1)[0])]
+    stage = SUITE_STAGES[suite][int(np.asarray(priv["stage_id"]).reshape(-1)[0])]
+    return expert_action(priv, stage) if suite == "needle" else tissue_expert_action(priv, stage)
 
 
 class ScriptedExpert(TensorDictModuleBase):
@@ -144,7 +230,8 @@ class ScriptedExpert(TensorDictModuleBase):
         actions = []
         for i in range(flat.shape[0]):
             priv = {n: priv_all[i].get(n).numpy() for n in self.names}
-            actions.append(expert_action(priv, STAGES[int(priv_all[i].get("stage_id"))]))
+            priv["stage_id"] = priv_all[i].get("stage_id").numpy()
+            actions.append(suite_expert_action(priv))
         action = torch.as_tensor(np.stack(actions)).reshape(*batch, 14)
         tensordict.set(keys.ACTION, action.to(tensordict.device) if tensordict.device else action)
         return tensordict

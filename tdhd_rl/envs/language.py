@@ -14,6 +14,11 @@ INSTRUCTIONS = {
         "pick": "grasp the needle with the left instrument and lift it",
         "regrasp": "hand the needle over to the right instrument",
     },
+    "tissue": {
+        "reach": "move the left instrument to the lesion",
+        "lift": "grasp the lesion with the left instrument and lift it",
+        "resection": "cut the lesion free with the scissors while holding it up",
+    },
 }
 
 

@@ -172,11 +172,21 @@ class SurgicalScene:
         """(Re)create the world. Every episode rebuilds it from scratch (``resetSimulation``), so
         an episode depends on its seed only, not on what the world simulated before: Bullet's
         solver and contact caches survive ``saveState``/``restoreState``."""
-        c, cfg, S = self.client, self.cfg, SIM_SCALE
+        self._build_world()
+        self._build_phantom()
+        self._build_objects()
+        self._build_arms()
+
+    def _build_world(self) -> None:
+        c, cfg = self.client, self.cfg
         c.resetSimulation()
         c.setTimeStep(1.0 / cfg.physics_hz)
         c.setGravity(0, 0, -9.81 * SIM_SCALE)
         c.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1)
+
+    def _build_phantom(self) -> None:
+        """The pad (a compliant rigid box) and the table."""
+        c, cfg, S = self.client, self.cfg, SIM_SCALE
         sx, sy, sz = cfg.phantom_size
         col = c.createCollisionShape(p.GEOM_BOX, halfExtents=[S * sx / 2, S * sy / 2, S * sz / 2])
         vis = c.createVisualShape(p.GEOM_BOX, halfExtents=[S * sx / 2, S * sy / 2, S * sz / 2], rgbaColor=[0.93, 0.62, 0.60, 1])
@@ -188,11 +198,21 @@ class SurgicalScene:
         table_col = c.createCollisionShape(p.GEOM_PLANE)
         table_vis = c.createVisualShape(p.GEOM_BOX, halfExtents=[S * 0.8, S * 0.8, 0.001], rgbaColor=[0.35, 0.45, 0.55, 1])
         self.table = c.createMultiBody(0, table_col, table_vis)
+
+    def _build_objects(self) -> None:
+        """What the tasks manipulate: here the needle."""
         self.needle = self._build_needle()
+        self.graspable = self.needle  #: the body the grasp model attaches to
+
+    #: the instrument of each arm (a URDF in ``assets``)
+    instruments = {"left": ASSET, "right": ASSET}
+
+    def _build_arms(self) -> None:
+        c, cfg, S = self.client, self.cfg, SIM_SCALE
         self.arms = {}
         for side, (x, yaw) in zip(ARMS, ((-cfg.base_offset, 0.0), (cfg.base_offset, math.pi))):
             body = c.loadURDF(
-                str(ASSET), basePosition=[S * x, 0, 0], baseOrientation=c.getQuaternionFromEuler([0, 0, yaw]),
+                str(self.instruments[side]), basePosition=[S * x, 0, 0], baseOrientation=c.getQuaternionFromEuler([0, 0, yaw]),
                 useFixedBase=True, globalScaling=S, flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS,
             )
             joints, links = {}, {}

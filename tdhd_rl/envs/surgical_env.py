@@ -12,12 +12,14 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
-from tdhd_rl.envs.experts import STAGES, expert_action
+from tdhd_rl.envs.experts import SUITE_STAGES, SUITES, suite_expert_action
 from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.language import INSTRUCTIONS, TOKENIZER
 from tdhd_rl.envs.scene import ARMS, JAW_LIMIT, SceneConfig, SurgicalScene
 from tdhd_rl.envs.tasks import TASKS, TaskSpec
-from tdhd_rl.envs.tasks.needle import needle_frame, stage_success
+from tdhd_rl.envs.tasks import needle as needle_tasks
+from tdhd_rl.envs.tasks import tissue as tissue_tasks
+from tdhd_rl.envs.tissue_scene import TissueConfig, TissueProperties, TissueScene
 
 __all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "STATE_LAYOUT", "SurgicalEnv"]
 
@@ -42,6 +44,9 @@ class Randomization:
     needle_xy: float = 0.03  #: half-range of the needle midpoint position around the centre [m]
     needle_yaw: float = math.pi  #: half-range of the needle tangent's yaw [rad]
     phantom_xy: float = 0.01  #: half-range of the phantom pad placement [m]
+    lesion_xy: float = 0.025  #: tissue: half-range of the lesion position around the centre [m]
+    lesion_yaw: float = 0.4  #: tissue: half-range of the lesion's yaw about pi / 2 [rad]
+    stiffness: tuple[float, float] = (25.0, 40.0)  #: tissue: per-trial membrane stiffness range (sim units)
 
 
 @dataclass
@@ -54,6 +59,8 @@ class Disturbances:
     actuation_noise: float = 0.0  #: std of the TCP target position noise [m]
     camera_jitter: float = 0.0  #: std of the exterior camera eye position noise [m]
     latency: int = 0  #: control latency in steps (actions apply this many steps late)
+    boundary_drift: float = 0.0  #: tissue: slide of the held lesion toward its pedicle per unit strain [m/s]
+    stiffness_variation: float = 0.0  #: tissue: extra relative half-range of the per-trial stiffness
 
 
 class SurgicalEnv(EnvBase):
@@ -106,7 +113,9 @@ class SurgicalEnv(EnvBase):
             raise ValueError(f"latency must be >= 0 steps, got {self.disturbances.latency}.")
         super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
         self.privileged = bool(privileged)
-        self.scene = SurgicalScene(SceneConfig(image_size=tuple(int(v) for v in image_size)))
+        self.suite = self.spec_task.suite
+        size = tuple(int(v) for v in image_size)
+        self.scene = TissueScene(TissueConfig(image_size=size)) if self.suite == "tissue" else SurgicalScene(SceneConfig(image_size=size))
         self.scene.camera_jitter = self.disturbances.camera_jitter
         self.stages = self.spec_task.stages
         self.instructions = [INSTRUCTIONS[self.spec_task.suite][s] for s in self.stages]
@@ -160,19 +169,57 @@ class SurgicalEnv(EnvBase):
             out[f"tcp_{side}_pos"], out[f"tcp_{side}_quat"] = pos, quat
             out[f"jaw_{side}"] = scene.jaw_angles(side)
             out[f"target_{side}_pos"] = scene.targets[side]["pos"]
+        if self.suite == "tissue":
+            out.update(self._tissue_privileged())
+        else:
+            out.update(self._needle_privileged())
+        out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
+        out["style"] = self._style.astype(np.float32)
+        out["surface_z"] = np.array([scene.cfg.surface_z])
+        if self.suite == "needle":
+            out["needle_pos"], out["needle_quat"] = scene.needle_pose()
+            out["midpoint"] = scene.needle_point(0.0)[0]
+        out["stage_id"] = np.array(SUITE_STAGES[self.suite].index(self._current_stage()), dtype=np.int64)
+        out["suite_id"] = np.array([SUITES.index(self.suite)], dtype=np.int64)
+        return out
+
+    def _needle_privileged(self) -> dict[str, np.ndarray]:
+        scene, out = self.scene, {}
         out["left_grasp_point"], out["left_grasp_tangent"] = scene.needle_point(self._style_t[0])
         # the right arm takes the end of the arc on its own side (+x), clear of the left jaws
         t = self._style_t[1]
         if scene.needle_point(-t)[0][0] > scene.needle_point(t)[0][0]:
             t = -t
         out["right_grasp_point"], out["right_grasp_tangent"] = scene.needle_point(t)
-        out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
-        out["style"] = self._style.astype(np.float32)
-        out["surface_z"] = np.array([scene.cfg.surface_z])
-        out["needle_pos"], out["needle_quat"] = scene.needle_pose()
-        out["midpoint"] = scene.needle_point(0.0)[0]
-        out["stage_id"] = np.array(STAGES.index(self._current_stage()), dtype=np.int64)
         return out
+
+    def _tissue_privileged(self) -> dict[str, np.ndarray]:
+        from tdhd_rl.envs.experts import TISSUE_GRASP_OFFSET
+        from tdhd_rl.envs.geometry import quat_rotate
+
+        scene, out = self.scene, {}
+        pos, quat = scene.lesion_pose()
+        axis = quat_rotate(quat, [0.0, 1.0, 0.0])  # long axis, toward the free end
+        out["lesion_pos"], out["lesion_quat"] = pos, quat
+        out["lesion_point"] = scene.lesion_point()
+        out["lesion_axis"] = axis
+        out["grasp_point"] = scene.lesion_point() + axis * TISSUE_GRASP_OFFSET
+        pedicle = scene.pedicle_points()
+        out["cut_target"] = pedicle[0] if len(pedicle) else np.zeros(3)
+        out["connections"] = np.array([len(scene.connections)], dtype=np.float32)
+        out["scissors_armed"] = np.array([scene.scissors_armed], dtype=np.float32)
+        out["cuts"] = np.array([scene.cuts], dtype=np.float32)
+        out["tears"] = np.array([scene.tears], dtype=np.float32)
+        out["strain"] = np.array([scene.connection_strain()], dtype=np.float32)
+        out["deformation"] = np.array([scene.membrane_deformation()], dtype=np.float32)
+        return out
+
+    def _frame(self) -> dict:
+        return (tissue_tasks.lesion_frame if self.suite == "tissue" else needle_tasks.needle_frame)(self.scene)
+
+    def _stage_success(self, stage: str) -> bool:
+        tasks = tissue_tasks if self.suite == "tissue" else needle_tasks
+        return tasks.stage_success(stage, self.scene, self._reference)
 
     def _current_stage(self) -> str:
         return self.stages[min(self._stage, len(self.stages) - 1)]
@@ -229,11 +276,26 @@ class SurgicalEnv(EnvBase):
         t_right = rng.uniform(0.9, 1.2)
         self._style_t = (rng.uniform(-0.1, 0.1), t_right)
         phantom_xy = rng.uniform(-r.phantom_xy, r.phantom_xy, 2)
-        self.scene.reset(
-            needle_xy=phantom_xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
-            needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)),
-            phantom_xy=phantom_xy,
-        )
+        if self.suite == "tissue":
+            # style[2] is the traction height [m] (TCP rise over the grasp) in this suite
+            self._style[2] = rng.uniform(0.009, 0.013)
+            low, high = r.stiffness
+            v = self.disturbances.stiffness_variation
+            stiffness = rng.uniform(low * (1 - v), high * (1 + v))
+            self.scene.reset_tissue(
+                lesion_xy=phantom_xy + rng.uniform(-r.lesion_xy, r.lesion_xy, 2),
+                # the pedicle faces the scissors (+x, the right arm) and the free end the
+                # grasper, so the two instruments never cross: yaw pi/2 +- the range
+                lesion_yaw=math.pi / 2 + float(rng.uniform(-r.lesion_yaw, r.lesion_yaw)),
+                phantom_xy=phantom_xy,
+                tissue=TissueProperties(stiffness=float(stiffness), boundary_drift=self.disturbances.boundary_drift),
+            )
+        else:
+            self.scene.reset(
+                needle_xy=phantom_xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
+                needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)),
+                phantom_xy=phantom_xy,
+            )
 
         d = self.disturbances
         self._shift_step = int(rng.integers(10, max(11, self.max_steps // 2))) if d.phantom_shift else -1
@@ -241,9 +303,9 @@ class SurgicalEnv(EnvBase):
         self._stage = 0
         self._steps = 0
         self._reference = None
-        for _ in range(10):  # let the needle settle on the pad
+        for _ in range(10):  # let the needle (the lesion) settle on the pad (the membrane)
             self.scene.step_physics()
-        self._reference = needle_frame(self.scene)
+        self._reference = self._frame()
 
     def _run_setup(self) -> bool:
         """Produce the state the predecessor stages leave, with the expert, without rendering
@@ -258,9 +320,9 @@ class SurgicalEnv(EnvBase):
         for stage in self.spec_task.setup_stages:
             for _ in range(TASKS[f"{self.spec_task.suite}_{stage}"].max_steps):
                 priv = self._privileged()
-                priv["stage_id"] = np.array(STAGES.index(stage))
-                self._apply(expert_action(priv, stage))
-                if stage_success(stage, self.scene, self._reference):
+                priv["stage_id"] = np.array(SUITE_STAGES[self.suite].index(stage))
+                self._apply(suite_expert_action(priv))
+                if self._stage_success(stage):
                     break
             else:
                 return False
@@ -325,7 +387,7 @@ class SurgicalEnv(EnvBase):
         self._steps += 1
         success = {}
         for i, stage in enumerate(self.stages):
-            ok = i <= self._stage and stage_success(stage, self.scene, self._reference)
+            ok = i <= self._stage and self._stage_success(stage)
             success[stage] = ok
         if success[self._current_stage()] and self._stage < len(self.stages) - 1:
             self._stage += 1
