@@ -111,6 +111,13 @@ class SurgicalEnv(EnvBase):
         self.disturbances = _dataclass(Disturbances, disturbances)
         if self.disturbances.latency < 0:
             raise ValueError(f"latency must be >= 0 steps, got {self.disturbances.latency}.")
+        low, high = (float(v) for v in self.randomization.stiffness)
+        if not 0 < low <= high:
+            raise ValueError(f"randomization.stiffness must be a range 0 < low <= high, got {self.randomization.stiffness!r}.")
+        if not self.disturbances.boundary_drift >= 0:
+            raise ValueError(f"boundary_drift must be >= 0, got {self.disturbances.boundary_drift!r}.")
+        if not 0 <= self.disturbances.stiffness_variation < 1:
+            raise ValueError(f"stiffness_variation must be in [0, 1), got {self.disturbances.stiffness_variation!r}.")
         super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
         self.privileged = bool(privileged)
         self.suite = self.spec_task.suite
@@ -288,7 +295,7 @@ class SurgicalEnv(EnvBase):
                 # grasper, so the two instruments never cross: yaw pi/2 +- the range
                 lesion_yaw=math.pi / 2 + float(rng.uniform(-r.lesion_yaw, r.lesion_yaw)),
                 phantom_xy=phantom_xy,
-                tissue=TissueProperties(stiffness=float(stiffness), boundary_drift=self.disturbances.boundary_drift),
+                tissue=TissueProperties(stiffness=float(stiffness)),
             )
         else:
             self.scene.reset(
@@ -311,10 +318,14 @@ class SurgicalEnv(EnvBase):
         """Produce the state the predecessor stages leave, with the expert, without rendering
         and without disturbances (they act on the evaluated stage only)."""
         disturbances, self.disturbances = self.disturbances, Disturbances()
+        if self.suite == "tissue":
+            self.scene.boundary_drift = 0.0
         try:
             return self._run_expert_stages()
         finally:
             self.disturbances = disturbances
+            if self.suite == "tissue":
+                self.scene.boundary_drift = disturbances.boundary_drift
 
     def _run_expert_stages(self) -> bool:
         for stage in self.spec_task.setup_stages:
@@ -365,7 +376,7 @@ class SurgicalEnv(EnvBase):
             scene.set_target(side, target, tracking_error=noise)
             for k, v in clamped.items():
                 flags[k] |= v
-            if d.needle_slip and scene.grasped(side) and self._rng.random() < d.needle_slip:
+            if d.needle_slip and self.suite == "needle" and scene.grasped(side) and self._rng.random() < d.needle_slip:
                 scene.grasps[side]["slip"] = float(self._rng.normal(0.0, d.slip_angle))
         if self._steps == self._shift_step:
             scene.shift_phantom(self._rng.normal(0.0, d.phantom_shift, 2))

@@ -24,7 +24,7 @@ Model (true scale, the simulation runs at ``SIM_SCALE`` x like the needle scene)
   sever it too, but are counted as damage and a resection with a tear fails.
 - **Boundary drift** (a disturbance): under traction the nodule slides in the grasp toward
   its pedicle at ``boundary_drift`` x strain [m/s], so the cutting boundary moves during
-  execution beyond what the tent alone does.
+  execution beyond what the tent alone does (at most ``MAX_DRIFT`` in all).
 """
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ __all__ = ["CUT_ANGLE", "OPEN_ANGLE", "SCISSORS", "TissueProperties", "TissueSce
 SCISSORS = ASSET.with_name("rm65_scissors.urdf")
 CUT_ANGLE = 0.08  #: [rad] blade angle below which a closure cuts
 OPEN_ANGLE = 0.3  #: [rad] the blades must have opened beyond this since the last closure
+MAX_DRIFT = 0.003  #: [m] the held nodule slides at most this far in the jaws
 BLADE_LENGTH = 0.012  #: [m] (the URDF's blade boxes); the scissors' TCP is at their midpoint
 MEMBRANE_COLOR = (0.93, 0.62, 0.60, 1.0)  #: the pad's colour
 LESION_COLOR = (0.84, 0.50, 0.50, 1.0)  #: a slightly darker, redder pink: limited contrast
@@ -65,7 +66,6 @@ class TissueProperties:
     connections: int = 3  #: pedicle nodes pinned to the lesion
     cut_width: float = 0.0035  #: [m] half-width (along the blades' width) of the region a closure cuts
     cut_gap: float = 0.003  #: [m] half-distance between the blade planes within which a node is cut
-    boundary_drift: float = 0.0  #: disturbance: nodule slide speed in the grasp per unit strain [m/s]
 
 
 @dataclass
@@ -90,6 +90,10 @@ class TissueScene(SurgicalScene):
     (right). Same control, cameras and safety layer as :class:`SurgicalScene`."""
 
     instruments = {"left": ASSET, "right": SCISSORS}
+    #: disturbance: slide speed of the held nodule toward its pedicle per unit of excess strain
+    #: [m/s]; the env sets it for the evaluated stage only (not while an expert sets it up)
+    boundary_drift = 0.0
+    grasp_force = 200.0  #: force limit of the grasp constraint (sim units)
 
     def __init__(self, config: TissueConfig | None = None):
         self._mesh_dir = tempfile.mkdtemp(prefix="tdhd_tissue_")
@@ -257,6 +261,11 @@ class TissueScene(SurgicalScene):
                 worst = max(worst, float(np.linalg.norm(nodes[i] - nodes[j]) / rest))
         return worst
 
+    @property
+    def rest_nodes(self) -> np.ndarray:
+        """``[n * n, 3]`` rest positions of the membrane nodes [m] (as built)."""
+        return self._rest
+
     def membrane_deformation(self) -> float:
         """Largest node displacement from its rest position [m] (how much the phantom deforms)."""
         return float(np.linalg.norm(self.membrane_nodes() - self._rest, axis=1).max())
@@ -309,7 +318,7 @@ class TissueScene(SurgicalScene):
                 self.release(side)
                 return
             g["steps"] += 1
-            if self.cfg.tissue.boundary_drift:
+            if self.boundary_drift:
                 self._drift(side)
             return
         if not closing or not all(self.jaw_contacts(side)):
@@ -323,7 +332,7 @@ class TissueScene(SurgicalScene):
             arm["body"], arm["tcp"], self.lesion, -1, p.JOINT_FIXED, [0, 0, 0],
             parentFramePosition=rel_pos, childFramePosition=[0, 0, 0], parentFrameOrientation=rel_quat,
         )
-        c.changeConstraint(cid, maxForce=200.0)
+        c.changeConstraint(cid, maxForce=self.grasp_force)
         for jaw in arm["jaws"]:
             c.setCollisionFilterPair(arm["body"], self.lesion, jaw, -1, 0)
         self.grasps[side] = {"cid": cid, "rel_pos": np.array(rel_pos), "rel_quat": np.array(rel_quat), "steps": 0}
@@ -334,24 +343,33 @@ class TissueScene(SurgicalScene):
         return 0 if g is None else int(g["steps"])
 
     def _drift(self, side: str) -> None:
-        """Slide the held nodule toward its pedicle in proportion to the traction strain."""
-        c, g, tp = self.client, self.grasps[side], self.cfg.tissue
+        """Slide the held nodule toward its pedicle in proportion to the traction strain: the
+        nodule is moved (its pinned membrane nodes with it) and the grasp re-made there."""
+        c, g = self.client, self.grasps[side]
         excess = self.connection_strain() - 1.0
         if excess <= 0 or not self.connections:
             return
-        _, l_quat = self.lesion_pose()
+        step = min(self.boundary_drift * excess / self.cfg.control_hz, MAX_DRIFT - g.get("drift", 0.0))
+        if step <= 0:
+            return
+        g["drift"] = g.get("drift", 0.0) + step
+        l_pos, l_quat = c.getBasePositionAndOrientation(self.lesion)
+        toward = quat_rotate(np.array(l_quat), [0.0, -1.0, 0.0])  # lesion -y: its pedicle
+        new_pos = (np.array(l_pos) + toward * step * SIM_SCALE).tolist()
+        velocity = c.getBaseVelocity(self.lesion)
+        c.resetBasePositionAndOrientation(self.lesion, new_pos, l_quat)
+        c.resetBaseVelocity(self.lesion, *velocity)
         tcp_pos, tcp_quat = self.tcp_pose(side)
-        toward = quat_rotate(l_quat, [0.0, -1.0, 0.0])  # lesion -y: its pedicle
-        shift_world = toward * tp.boundary_drift * excess / self.cfg.control_hz
-        shift_tcp = quat_rotate(quat_conj(tcp_quat), shift_world) * SIM_SCALE
-        g["rel_pos"] = g["rel_pos"] + shift_tcp
+        rel_pos, rel_quat = c.multiplyTransforms(
+            *c.invertTransform((tcp_pos * SIM_SCALE).tolist(), tcp_quat.tolist()), new_pos, l_quat
+        )
+        g["rel_pos"], g["rel_quat"] = np.array(rel_pos), np.array(rel_quat)
         c.removeConstraint(g["cid"])
         g["cid"] = c.createConstraint(
             self.arms[side]["body"], self.arms[side]["tcp"], self.lesion, -1, p.JOINT_FIXED, [0, 0, 0],
-            parentFramePosition=g["rel_pos"].tolist(), childFramePosition=[0, 0, 0],
-            parentFrameOrientation=g["rel_quat"].tolist(),
+            parentFramePosition=rel_pos, childFramePosition=[0, 0, 0], parentFrameOrientation=rel_quat,
         )
-        c.changeConstraint(g["cid"], maxForce=200.0)
+        c.changeConstraint(g["cid"], maxForce=self.grasp_force)
 
     def blade_angle(self) -> float:
         return float(self.jaw_angles("right").mean())
