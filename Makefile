@@ -2,7 +2,10 @@
 # make demo  : the main job: fixed-horizon vs TDHD execution of the shipped pi0 checkpoint on the
 #              needle suite, printed as the paper's Table I / Table II (runs/demo/tables.md)
 # make train-demo : the recorded command that produced the shipped checkpoint and its thresholds
-# make reproduce  : collection -> training -> calibration -> evaluation sweep, from nothing (runs/reproduce)
+# make train-tissue : the same for the tissue suite (checkpoints/pi0_tissue.pt, tdhd_pi0_tissue)
+# make demo-tissue  : fixed-horizon vs TDHD of the shipped tissue policy on the tissue suite
+# make reproduce  : collection -> training -> calibration -> evaluation sweep, from nothing, for
+#                   both suites (runs/reproduce/needle, runs/reproduce/tissue)
 # make demo-mock  : the TDHD gate on the mock dual-arm env (seconds)
 PYTHON ?= python3
 VENV ?= .venv
@@ -17,9 +20,13 @@ DEMO_RUN ?= runs/pi0_needle
 DEMO_CKPT ?= checkpoints/pi0_needle.pt
 DEMO_STRATEGY ?= tdhd_pi0_needle
 DEMO_EPISODES ?= 50
+TISSUE_DATA ?= data/tissue
+TISSUE_RUN ?= runs/pi0_tissue
+TISSUE_CKPT ?= checkpoints/pi0_tissue.pt
+TISSUE_STRATEGY ?= tdhd_pi0_tissue
 REPRO ?= runs/reproduce
 
-.PHONY: install test test-slow demo demo-mock train-demo reproduce clean
+.PHONY: install test test-slow demo demo-tissue demo-mock train-demo train-tissue reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -42,6 +49,12 @@ demo: $(STAMP)
 		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
 	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md --plot runs/demo/sweep.png
 
+demo-tissue: $(STAMP)
+	rm -rf runs/demo_tissue
+	$(BIN)/python -m tdhd_rl.evaluate --multirun env=tissue checkpoint=$(TISSUE_CKPT) strategy=fixed_smax,$(TISSUE_STRATEGY) \
+		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo_tissue hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+	$(BIN)/python -m tdhd_rl.summarize runs/demo_tissue --out runs/demo_tissue/tables.md --plot runs/demo_tissue/sweep.png
+
 demo-mock: $(STAMP)
 	$(BIN)/python -m tdhd_rl.demo
 
@@ -52,15 +65,34 @@ train-demo: $(STAMP)
 		out=conf/strategy/$(DEMO_STRATEGY).yaml report_dir=docs/calibration
 	mkdir -p $(dir $(DEMO_CKPT)) && cp $(DEMO_RUN)/policy.pt $(DEMO_CKPT)
 
-reproduce: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect out_dir=$(REPRO)/data seed=0
-	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(REPRO)/data out_dir=$(REPRO)/pi0_needle seed=0 steps=6000 augment_shift=4
-	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(REPRO)/pi0_needle/policy.pt data_dir=$(REPRO)/data \
-		out=$(REPRO)/conf/strategy/tdhd_calibrated.yaml
-	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/pi0_needle/policy.pt \
-		'hydra.searchpath=[file://$(abspath $(REPRO))/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
-		hydra.sweep.dir=$(REPRO)/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
-	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/eval --out $(REPRO)/tables.md --plot $(REPRO)/sweep.png
+train-tissue: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect suite=tissue out_dir=$(TISSUE_DATA) seed=0
+	$(BIN)/python -m tdhd_rl.train suite=tissue policy=pi0 data_dir=$(TISSUE_DATA) out_dir=$(TISSUE_RUN) seed=0 steps=6000 augment_shift=4
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_RUN)/policy.pt data_dir=$(TISSUE_DATA) \
+		out=conf/strategy/$(TISSUE_STRATEGY).yaml report_dir=docs/calibration
+	mkdir -p $(dir $(TISSUE_CKPT)) && cp $(TISSUE_RUN)/policy.pt $(TISSUE_CKPT)
+
+reproduce: reproduce-needle reproduce-tissue
+
+reproduce-needle: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect out_dir=$(REPRO)/needle/data seed=0
+	$(BIN)/python -m tdhd_rl.train policy=pi0 data_dir=$(REPRO)/needle/data out_dir=$(REPRO)/needle/pi0 seed=0 steps=6000 augment_shift=4
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(REPRO)/needle/pi0/policy.pt data_dir=$(REPRO)/needle/data \
+		out=$(REPRO)/needle/conf/strategy/tdhd_calibrated.yaml
+	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/needle/pi0/policy.pt \
+		'hydra.searchpath=[file://$(abspath $(REPRO))/needle/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
+		hydra.sweep.dir=$(REPRO)/needle/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/needle/eval --out $(REPRO)/needle/tables.md --plot $(REPRO)/needle/sweep.png
+
+reproduce-tissue: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect suite=tissue out_dir=$(REPRO)/tissue/data seed=0
+	$(BIN)/python -m tdhd_rl.train suite=tissue policy=pi0 data_dir=$(REPRO)/tissue/data out_dir=$(REPRO)/tissue/pi0 seed=0 steps=6000 augment_shift=4
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(REPRO)/tissue/pi0/policy.pt data_dir=$(REPRO)/tissue/data \
+		out=$(REPRO)/tissue/conf/strategy/tdhd_calibrated.yaml
+	$(BIN)/python -m tdhd_rl.evaluate +experiment=tissue_ablation checkpoint=$(REPRO)/tissue/pi0/policy.pt \
+		'hydra.searchpath=[file://$(abspath $(REPRO))/tissue/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
+		hydra.sweep.dir=$(REPRO)/tissue/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/tissue/eval --out $(REPRO)/tissue/tables.md --plot $(REPRO)/tissue/sweep.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis outputs multirun runs/demo

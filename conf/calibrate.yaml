@@ -2,8 +2,9 @@
 # TDHD thresholds for one checkpoint from held-out demonstrations (docs/tdhd.md): writes a
 # strategy YAML (+ .json summary, + .png plot) that evaluate reads with strategy=<its name>.
 checkpoint: runs/pi0_needle/policy.pt
-data_dir: data/needle
-tasks: [needle_reach, needle_pick, needle_regrasp]
+suite: needle               # or tissue
+data_dir: data/${suite}
+tasks: null                 # null: the suite's subtasks
 split: test                 # held-out episodes
 observations: 1024          # chunks sampled (one per observation)
 batch_size: 64

@@ -1,7 +1,7 @@
-# python -m tdhd_rl.collect [episodes_per_task=100] [workers=2] [out_dir=data/needle]
+# python -m tdhd_rl.collect [suite=needle|tissue] [episodes_per_task=100] [workers=2] [out_dir=data/<suite>]
 # Scripted-expert demonstrations, one HDF5 file per successful episode (docs/data.md).
 suite: needle
-tasks: [needle_reach, needle_pick, needle_regrasp]
+tasks: null                 # null: the suite's subtasks (needle_reach, needle_pick, needle_regrasp)
 episodes_per_task: 100      # successful episodes kept per task (the paper: 100 per subtask)
 train_fraction: 0.8         # the first 80% of episode indices are "train", the rest "test"
 out_dir: data/${suite}

@@ -1,12 +1,13 @@
-# python -m tdhd_rl.train [policy=pi0|pi05] [steps=6000] [data_dir=data/needle]
+# python -m tdhd_rl.train [suite=needle|tissue] [policy=pi0|pi05] [steps=6000] [data_dir=data/<suite>]
 # Offline behaviour cloning with the flow-matching loss on HDF5 demonstrations (docs/training.md).
 defaults:
   - policy: pi0
   - _self_
 
-data_dir: data/needle
-tasks: [needle_reach, needle_pick, needle_regrasp]
-out_dir: runs/${policy.variant}_needle
+suite: needle              # or tissue
+data_dir: data/${suite}    # a folder, or a list of folders pooled: [data/needle,data/needle_dart]
+tasks: null                # null: the suite's subtasks
+out_dir: runs/${policy.variant}_${suite}
 seed: 0
 steps: 6000               # 20000 overfits the 240 training episodes (docs/results.md)
 batch_size: 64

@@ -32,6 +32,9 @@ __all__ = ["calibrate"]
 
 
 def validate(cfg: dict) -> None:
+    from tdhd_rl.envs.tasks import resolve_tasks
+
+    cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
     for name in ("observations", "batch_size"):
         if isinstance(cfg[name], bool) or not isinstance(cfg[name], int) or cfg[name] < 1:
             raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")

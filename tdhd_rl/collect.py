@@ -73,7 +73,7 @@ def plan(cfg) -> list[tuple]:
     out_dir = Path(cfg["out_dir"])
     jobs = []
     for task_index, task in enumerate(cfg["tasks"]):
-        if task not in TASKS:
+        if task not in TASKS:  # (validate() checked them; plan() may be called on its own)
             raise ValueError(f"unknown task {task!r} in collect.tasks; choose from {sorted(TASKS)}.")
         folder = out_dir / task
         if folder.exists():
@@ -86,6 +86,12 @@ def plan(cfg) -> list[tuple]:
 
 
 def validate(cfg) -> None:
+    from tdhd_rl.envs.tasks import resolve_tasks
+
+    try:
+        cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
+    except ValueError as err:
+        raise ValueError(f"collect: {err}") from None
     n = cfg["episodes_per_task"]
     if not isinstance(n, int) or not 1 <= n <= 1000:
         raise ValueError(f"episodes_per_task must be an integer in [1, 1000], got {n!r}.")

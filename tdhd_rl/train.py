@@ -31,6 +31,9 @@ POLICY = "policy.pt"
 
 
 def validate(cfg: dict) -> None:
+    from tdhd_rl.envs.tasks import resolve_tasks
+
+    cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride"):
         if not isinstance(cfg[name], int) or cfg[name] < 1:
             raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
