@@ -114,8 +114,8 @@ def test_summarize_merges_runs(tiny_checkpoint, tmp_path):
         summarize(tmp_path / "empty")
 
 
-@pytest.mark.parametrize("name", ["ablation", "table1"])
-def test_experiment_configs_compose(name):
+@pytest.mark.parametrize("name, env", [("ablation", "needle"), ("table1", "needle"), ("tissue_ablation", "tissue")])
+def test_experiment_configs_compose(name, env):
     from pathlib import Path
 
     from hydra import compose, initialize_config_dir
@@ -123,8 +123,10 @@ def test_experiment_configs_compose(name):
     conf = str(Path(__file__).resolve().parents[1] / "conf")
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
-    assert cfg.env.name == "needle" and cfg.episodes == 50
+    assert cfg.env.name == env and cfg.episodes == 50
     assert "tdhd" in cfg.hydra.sweeper.params.strategy
+    for option in str(cfg.hydra.sweeper.params.strategy).split(","):
+        assert (Path(conf) / "strategy" / f"{option}.yaml").exists(), option
 
 
 @pytest.mark.slow

@@ -1,4 +1,5 @@
-"""The shipped demo checkpoint and its calibrated TDHD thresholds (made by `make train-demo`)."""
+"""The shipped checkpoints and their calibrated TDHD thresholds (made by `make train-demo` and
+`make train-tissue`)."""
 import json
 from pathlib import Path
 
@@ -8,27 +9,40 @@ from hydra.utils import instantiate
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT = ROOT / "checkpoints" / "pi0_needle.pt"
-STRATEGY = ROOT / "conf" / "strategy" / "tdhd_pi0_needle.yaml"
-REPORT = ROOT / "docs" / "calibration" / "tdhd_pi0_needle.json"
+SUITES = ["needle", "tissue"]
 
 
-def test_checkpoint_is_small_and_loads():
+def shipped(suite):
+    return (ROOT / "checkpoints" / f"pi0_{suite}.pt", ROOT / "conf" / "strategy" / f"tdhd_pi0_{suite}.yaml",
+            ROOT / "docs" / "calibration" / f"tdhd_pi0_{suite}.json")
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_checkpoint_is_small_and_loads(suite):
     from tdhd_rl.modules import load_policy
 
-    assert CHECKPOINT.stat().st_size <= 20 * 2 ** 20
-    policy = load_policy(CHECKPOINT)
+    checkpoint, _, _ = shipped(suite)
+    assert checkpoint.stat().st_size <= 20 * 2 ** 20
+    policy = load_policy(checkpoint)
     assert policy.config.variant == "pi0" and policy.config.horizon == 50
     assert tuple(policy.config.image_size) == (64, 64)
+    # its tokenizer knows its suite's instructions
+    from tdhd_rl.envs.language import INSTRUCTIONS
+
+    for text in INSTRUCTIONS[suite].values():
+        policy.tokenizer.encode(text, strict=True)
 
 
-def test_calibrated_strategy_matches_its_report():
+@pytest.mark.parametrize("suite", SUITES)
+def test_calibrated_strategy_matches_its_report(suite):
     from tdhd_rl.transforms import TDHDTransform
 
-    strategy = instantiate(yaml.safe_load(STRATEGY.read_text()))
-    report = json.loads(REPORT.read_text())
+    _, strategy_path, report_path = shipped(suite)
+    strategy = instantiate(yaml.safe_load(strategy_path.read_text()))
+    report = json.loads(report_path.read_text())
     assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
     assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
-    assert "checkpoint=runs/pi0_needle/policy.pt" in STRATEGY.read_text()  # the recorded command's run
+    assert f"checkpoint=runs/pi0_{suite}/policy.pt" in strategy_path.read_text()  # the recorded command's run
 
 
 def test_demo_pipeline_runs_on_the_shipped_checkpoint(tmp_path):

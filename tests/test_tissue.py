@@ -241,3 +241,17 @@ def test_soak_short():
     summary = soak.soak(3, 40, disturbances=disturbances, progress=False)
     assert summary["failures"] == [] and summary["control_steps"] == 120
     assert 0.0 < summary["max_deformation"] < soak.MAX_DEFORMATION
+
+
+def test_renders_only_where_asked():
+    env = make_env("tissue_lift", seed=0)
+    td = env.reset()
+    count = env.render_count
+    for _ in range(3):
+        td = step(env, td, hold_action(env))  # the flag is False in step()
+    assert env.render_count == count
+    td["action"] = hold_action(env)
+    td[keys.RENDER] = torch.tensor(True)
+    env.step(td)
+    assert env.render_count == count + 1
+    env.close()
