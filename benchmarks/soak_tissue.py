@@ -95,17 +95,20 @@ def soak(episodes: int, steps: int, *, tasks=TASKS, first_seed: int = 0, workers
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="soak", unit="episode")
+    def record(r):
+        results.append(r)
+        if progress:
+            if r["failure"]:  # reported as it happens, so an interrupted soak still tells
+                bar.write(f"FAILED {r['task']} seed {r['seed']}: {r['failure']}")
+            bar.update()
+
     if workers == 1:
         for job in jobs:
-            results.append(soak_episode(job))
-            if progress:
-                bar.update()
+            record(soak_episode(job))
     else:
         with mp.get_context("spawn").Pool(workers) as pool:
             for r in pool.imap_unordered(soak_episode, jobs):
-                results.append(r)
-                if progress:
-                    bar.update()
+                record(r)
     if progress:
         bar.close()
     failures = [r for r in results if r["failure"]]
