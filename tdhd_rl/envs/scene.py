@@ -390,7 +390,7 @@ class SurgicalScene:
     def jaw_contacts(self, side: str) -> tuple[bool, bool]:
         c, arm = self.client, self.arms[side]
         return tuple(
-            len(c.getContactPoints(bodyA=arm["body"], bodyB=self.needle, linkIndexA=jaw)) > 0
+            len(c.getContactPoints(bodyA=arm["body"], bodyB=self.graspable, linkIndexA=jaw)) > 0
             for jaw in arm["jaws"]
         )
 
@@ -465,7 +465,7 @@ class SurgicalScene:
         if g is not None:
             self.client.removeConstraint(g["cid"])
             for jaw in self.arms[side]["jaws"]:
-                self.client.setCollisionFilterPair(self.arms[side]["body"], self.needle, jaw, -1, 1)
+                self.client.setCollisionFilterPair(self.arms[side]["body"], self.graspable, jaw, -1, 1)
             self.grasps[side] = None
 
     def _update_grasp(self, side: str) -> None:

@@ -277,20 +277,6 @@ class TissueScene(SurgicalScene):
         c.resetBasePositionAndOrientation(self.phantom, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
 
     # -- grasp and cut ------------------------------------------------------------------------------
-    def jaw_contacts(self, side: str) -> tuple[bool, bool]:
-        c, arm = self.client, self.arms[side]
-        return tuple(
-            len(c.getContactPoints(bodyA=arm["body"], bodyB=self.lesion, linkIndexA=jaw)) > 0 for jaw in arm["jaws"]
-        )
-
-    def release(self, side: str) -> None:
-        g = self.grasps[side]
-        if g is not None:
-            self.client.removeConstraint(g["cid"])
-            for jaw in self.arms[side]["jaws"]:
-                self.client.setCollisionFilterPair(self.arms[side]["body"], self.lesion, jaw, -1, 1)
-            self.grasps[side] = None
-
     def _build_arms(self) -> None:
         super()._build_arms()
         c = self.client
