@@ -28,7 +28,7 @@ from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo, UnnormalizeChunk
+from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def make_collector(cfg: dict, policy, strategy, makers):
                               horizon=policy.config.horizon, hold_steps=cfg["hold_steps"],
                               # its own copy of the statistics: the collector ships the policy's
                               # tensors to the workers separately
-                              unnormalizer=UnnormalizeChunk(copy.deepcopy(policy.action_normalizer)),
+                              unnormalizer=copy.deepcopy(policy.unnormalizer()),
                               threads=threads)
             for maker in makers
         ]

@@ -23,7 +23,8 @@ from tqdm import tqdm
 from tdhd_rl import keys
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.envs.language import InstructionTokenizer
-from tdhd_rl.modules import FlowMatchingLoss, compute_stats, make_policy, save_policy
+from tdhd_rl.modules.policy import PADDING_MODES
+from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, make_policy, save_policy
 
 log = logging.getLogger(__name__)
 CHECKPOINT = "checkpoint.pt"
@@ -44,6 +45,8 @@ def validate(cfg: dict) -> None:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
     if not cfg["lr"] > 0:
         raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
+    if cfg.get("padding", "mask") not in PADDING_MODES:
+        raise ValueError(f"padding must be one of {PADDING_MODES}, got {cfg.get('padding')!r}.")
     logger = cfg.get("logger", "csv")
     if logger not in ("csv", "tensorboard"):
         raise ValueError(f"logger must be 'csv' or 'tensorboard', got {logger!r}.")
@@ -100,9 +103,14 @@ class Trainer:
         test_files = episode_files(cfg["data_dir"], cfg["tasks"], "test")
         self.test_set = EpisodeDataset(test_files, horizon, stride=cfg["stride"]) if test_files else None
         texts = self.train_set.instructions + (self.test_set.instructions if self.test_set else [])
+        config = PolicyConfig(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
+        frame = ActionFrame(config.delta_action_dims, config.delta_state_dims)
+        # absolute actions: the statistics of every action; delta actions: of every valid chunk
+        # step relative to its sample's state (what the policy is trained to output)
+        targets = self.train_set.actions() if frame.is_absolute else self.train_set.delta_targets(frame)
         self.policy = make_policy(
-            policy_cfg,
-            action_stats=compute_stats(self.train_set.actions()),
+            config,
+            action_stats=compute_stats(targets),
             state_stats=compute_stats(self.train_set.states()),
             tokenizer=InstructionTokenizer(texts),
             seed=cfg["seed"],
@@ -110,7 +118,7 @@ class Trainer:
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         self.data_gen = torch.Generator().manual_seed(cfg["seed"])
-        self.loss = FlowMatchingLoss(self.policy, generator=torch.Generator().manual_seed(cfg["seed"] + 1))
+        self.loss = FlowMatchingLoss(self.policy, padding=cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(cfg["seed"] + 1))
         self.step = 0
         if cfg["resume"] and (self.out / CHECKPOINT).exists():
             self._load()
@@ -161,7 +169,7 @@ class Trainer:
     def validation_loss(self) -> float | None:
         if self.test_set is None:
             return None
-        loss = FlowMatchingLoss(self.ema, generator=torch.Generator().manual_seed(12345))
+        loss = FlowMatchingLoss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
         total, count = 0.0, 0
         for batch in self.test_set.batches(self.cfg["batch_size"]):
             total += loss(batch)["loss"].item() * batch.shape[0]

@@ -116,6 +116,26 @@ def test_padding_is_masked():
     torch.testing.assert_close(a, b)
 
 
+def test_hold_padding_trains_the_held_last_action():
+    policy = make_policy(TINY, seed=0)
+    batch = observations(2)
+    batch[keys.CHUNK] = torch.randn(2, 8, 14)
+    pad = torch.zeros(2, 8, dtype=torch.bool)
+    pad[:, 4:] = True
+    batch[keys.ACTION_IS_PAD] = pad
+    hold = FlowMatchingLoss(policy, padding="hold", generator=torch.Generator().manual_seed(0))(batch)["loss"]
+    # the same as an unpadded chunk that holds its last valid action past the end
+    held = batch.clone()
+    held[keys.CHUNK][:, 4:] = held[keys.CHUNK][:, 3:4]
+    del held[keys.ACTION_IS_PAD]
+    explicit = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))(held)["loss"]
+    torch.testing.assert_close(hold, explicit)
+    masked = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))(batch)["loss"]
+    assert not torch.isclose(hold, masked)  # the padded steps count
+    with pytest.raises(ValueError, match="padding must be one of .*'clip'"):
+        FlowMatchingLoss(policy, padding="clip")
+
+
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 def test_overfits_a_tiny_dataset(variant):
     # 64 samples whose action chunks are a fixed function of the state: the flow-matching loss
@@ -213,12 +233,13 @@ def test_keypoint_tokens(variant, tmp_path):
         PolicyConfig(keypoints_per_view=-1)
 
 
-@pytest.mark.parametrize("name", ["pi0", "pi05"])
+@pytest.mark.parametrize("name", ["pi0", "pi05", "pi0_delta"])
 def test_hydra_policy_configs(name):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose(overrides=[f"+policy={name}"])
     policy = make_policy(dict(cfg.policy))
-    assert policy.config.variant == name
+    assert policy.config.variant == name.split("_")[0]
+    assert policy.action_frame.is_absolute == (name != "pi0_delta")
 
 
 def test_collector_runs_the_policy_in_front_of_the_gate():

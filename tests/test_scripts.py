@@ -48,3 +48,21 @@ def test_keyframes_include_first_and_last():
     assert len(idx) == 3 and idx[0] == 0 and idx[-1] == 9 and idx == sorted(set(idx))
     assert script.keyframe_indices(177, 6)[0] == 0 and script.keyframe_indices(177, 6)[-1] == 176
     assert script.keyframe_indices(2, 6) == [0, 1]
+
+
+def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys):
+    from tdhd_rl.collect import run as collect
+    from tdhd_rl.modules import make_policy, save_policy
+
+    collect(dict(suite="needle", tasks=["needle_reach"], episodes_per_task=1, train_fraction=1.0, out_dir=str(tmp_path / "data"),
+                 image_size=[16, 16], seed=0, max_attempts=3, workers=1))
+    tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
+                horizon=8, num_steps=2, delta_action_dims=(0, 1, 2), delta_state_dims=(12, 13, 14))
+    ckpt = save_policy(make_policy(tiny, seed=0), tmp_path / "p.pt")
+    script = load_script("open_loop_error")
+    summary = script.main(["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train",
+                           "--episodes", "1", "--every", "10", "--samples", "1", "--threads", "1"])
+    assert "chunk step k= 0" in capsys.readouterr().out
+    assert summary["episodes"] == 1 and summary["per_k_median_mm"][0] > 0
+    # one sample per frame has no spread around its own mean
+    assert all(d["spread"] == 0.0 for d in summary["k0_by_phase_median_mm"].values())

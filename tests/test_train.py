@@ -66,6 +66,22 @@ def test_training_runs_logs_and_checkpoints(data_dir, tmp_path):
     assert list((tmp_path / "train" / "scalars").glob("loss*"))
 
 
+def test_delta_policy_trains_on_relative_targets(data_dir, tmp_path):
+    from tdhd_rl.modules import ActionFrame, compute_stats
+
+    dims = dict(delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[12, 13, 14, 18, 19, 20])
+    trainer = Trainer(cfg(data_dir, tmp_path, policy={**TINY, **dims}, steps=2, padding="hold"))
+    frame = ActionFrame(dims["delta_action_dims"], dims["delta_state_dims"])
+    data = trainer.train_set.buffer[:]
+    targets = trainer.train_set.delta_targets(frame)
+    # every valid chunk step, relative to its own sample's state
+    assert targets.shape == (int((~data[keys.ACTION_IS_PAD]).sum()), 14)
+    torch.testing.assert_close(targets[0, :3], data[keys.CHUNK][0, 0, :3] - data[keys.STATE][0, 12:15])
+    torch.testing.assert_close(trainer.policy.action_normalizer.mean, compute_stats(targets)["mean"])
+    assert trainer.run()["step"] == 2
+    assert load_policy(tmp_path / "policy.pt").config.delta_state_dims == (12, 13, 14, 18, 19, 20)
+
+
 def test_resume_continues_the_same_run(data_dir, tmp_path):
     straight = Trainer(cfg(data_dir, tmp_path / "a"))
     straight.run()
@@ -78,7 +94,8 @@ def test_resume_continues_the_same_run(data_dir, tmp_path):
 
 
 @pytest.mark.parametrize("overrides, match", [(dict(steps=0), "steps"), (dict(ema_decay=1.0), "ema_decay"), (dict(lr=0), "lr"),
-                                              (dict(logger="wandb"), "logger must be 'csv' or 'tensorboard', got 'wandb'")])
+                                              (dict(logger="wandb"), "logger must be 'csv' or 'tensorboard', got 'wandb'"),
+                                              (dict(padding="zero"), r"padding must be one of \('mask', 'hold'\), got 'zero'")])
 def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
     with pytest.raises(ValueError, match=match):
         Trainer(cfg(data_dir, tmp_path / "x", **overrides))

@@ -108,6 +108,13 @@ class EpisodeDataset:
         data = self.buffer[:]
         return data[keys.CHUNK][..., 0, :]
 
+    def delta_targets(self, action_frame) -> torch.Tensor:
+        """Every valid chunk step relative to its sample's state (``action_frame.to_delta``),
+        for the statistics of a delta-action policy: ``[N_valid, A]``."""
+        data = self.buffer[:]
+        chunk = action_frame.to_delta(data[keys.CHUNK].float(), data[keys.STATE].float())
+        return chunk[~data[keys.ACTION_IS_PAD]]
+
     def states(self) -> torch.Tensor:
         return self.buffer[:][keys.STATE]
 

@@ -6,13 +6,14 @@
 """
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
-from tdhd_rl.modules.normalization import Normalizer, compute_stats
+from tdhd_rl.modules.normalization import ActionFrame, Normalizer, compute_stats
 from tdhd_rl.modules.policy import FlowMatchingLoss, FlowMatchingPolicy, load_policy, make_policy, save_policy
 from tdhd_rl.modules.prefix_encoder import PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler, euler_integrate
 
 __all__ = [
     "ActionExpert",
+    "ActionFrame",
     "FlowMatchingLoss",
     "FlowMatchingPolicy",
     "FlowMatchingSampler",

@@ -46,6 +46,11 @@ class PolicyConfig:
     num_samples: int = 2  #: K trajectories per chunk (1 for fixed-horizon baselines)
     eps: float = 0.1  #: perturbation scale of z_k = z1 + eps * eta_k
     normalization: str = "quantile"  #: "zscore" (pi0) or "quantile" (pi05) for actions and state
+    #: action dims predicted relative to the current state (openpi's ``DeltaActions``): the chunk
+    #: targets are ``a[t+k, action_dims] - state[t, state_dims]``, turned back into absolute
+    #: targets after sampling (:class:`~tdhd_rl.modules.normalization.ActionFrame`). Empty: absolute
+    delta_action_dims: tuple[int, ...] = ()
+    delta_state_dims: tuple[int, ...] = ()  #: the state dims they are relative to (same length)
     time_beta: tuple[float, float] = (1.5, 1.0)  #: training time distribution Beta(a, b) * 0.999 + 0.001 (openpi)
     extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
 
@@ -54,6 +59,8 @@ class PolicyConfig:
         self.image_size = tuple(int(v) for v in self.image_size)
         self.stem_channels = tuple(int(v) for v in self.stem_channels)
         self.time_beta = tuple(float(v) for v in self.time_beta)
+        self.delta_action_dims = tuple(int(v) for v in self.delta_action_dims)
+        self.delta_state_dims = tuple(int(v) for v in self.delta_state_dims)
         if self.variant not in ("pi0", "pi05"):
             raise ValueError(f"variant must be 'pi0' or 'pi05', got {self.variant!r}.")
         if self.normalization not in ("zscore", "quantile"):
@@ -68,6 +75,16 @@ class PolicyConfig:
         side = round(self.tokens_per_view ** 0.5)
         if side * side != self.tokens_per_view:
             raise ValueError(f"tokens_per_view must be a square number (a pooled grid), got {self.tokens_per_view}.")
+        if len(self.delta_action_dims) != len(self.delta_state_dims):
+            raise ValueError(
+                f"delta_action_dims {list(self.delta_action_dims)} and delta_state_dims "
+                f"{list(self.delta_state_dims)} must have the same length."
+            )
+        for name, dims, size in (("delta_action_dims", self.delta_action_dims, self.action_dim),
+                                 ("delta_state_dims", self.delta_state_dims, self.state_dim)):
+            bad = [d for d in dims if not 0 <= d < size]
+            if bad or len(set(dims)) != len(dims):
+                raise ValueError(f"{name} must be distinct indices in [0, {size}), got {list(dims)}.")
         if not self.cameras:
             raise ValueError("the policy needs at least one camera.")
         if min(self.image_size) < 2 ** len(self.stem_channels):

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["Normalizer", "compute_stats"]
+__all__ = ["ActionFrame", "Normalizer", "compute_stats"]
 
 _EPS = 1e-6
 
@@ -50,3 +50,49 @@ class Normalizer(nn.Module):
 
     def stats(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, name).clone() for name in ("mean", "std", "q01", "q99")}
+
+
+class ActionFrame(nn.Module):
+    """Which action dims are predicted relative to the current state (openpi's ``DeltaActions``
+    / ``AbsoluteActions`` pair): ``to_delta`` subtracts ``state[..., state_dims]`` from
+    ``chunk[..., action_dims]`` at every chunk step, ``to_absolute`` adds it back. With no dims
+    both are the identity (absolute actions).
+
+    In this project's layout the TCP positions are relative (action dims 0-2 / 7-9, state dims
+    12-14 / 18-20): the chunk becomes "where to move from here", which the wrist views
+    see directly, while the rotation vectors (not additive) and the jaws stay absolute.
+    """
+
+    def __init__(self, action_dims=(), state_dims=()):
+        super().__init__()
+        if len(action_dims) != len(state_dims):
+            raise ValueError(f"action_dims {list(action_dims)} and state_dims {list(state_dims)} differ in length.")
+        self.register_buffer("action_dims", torch.as_tensor(list(action_dims), dtype=torch.long), persistent=False)
+        self.register_buffer("state_dims", torch.as_tensor(list(state_dims), dtype=torch.long), persistent=False)
+
+    @property
+    def is_absolute(self) -> bool:
+        return self.action_dims.numel() == 0
+
+    def _offset(self, chunk: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        if state is None:
+            raise KeyError("delta actions need the state the chunk was predicted from.")
+        lead = chunk.shape[:-2]
+        state = state.to(chunk.dtype)
+        if state.shape[:-1] != lead:
+            # a chunk [*B, K, H, A] predicted from a state [*B, S]: broadcast over K
+            state = state.reshape(*state.shape[:-1], *([1] * (len(lead) - state.dim() + 1)), state.shape[-1])
+        offset = torch.zeros(*state.shape[:-1], 1, chunk.shape[-1], dtype=chunk.dtype, device=chunk.device)
+        offset[..., 0, self.action_dims] = state[..., self.state_dims]
+        return offset
+
+    def to_delta(self, chunk: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
+        """Absolute chunk ``[*B, H, A]`` -> relative to ``state`` ``[*B, S]``."""
+        return chunk if self.is_absolute else chunk - self._offset(chunk, state)
+
+    def to_absolute(self, chunk: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
+        """Relative chunk ``[*B, (K,) H, A]`` -> absolute targets."""
+        return chunk if self.is_absolute else chunk + self._offset(chunk, state)
+
+    def extra_repr(self) -> str:
+        return "absolute" if self.is_absolute else f"action_dims={self.action_dims.tolist()}, state_dims={self.state_dims.tolist()}"

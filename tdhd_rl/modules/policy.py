@@ -14,11 +14,11 @@ from tdhd_rl import keys
 from tdhd_rl.envs.language import TOKENIZER, InstructionTokenizer
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
-from tdhd_rl.modules.normalization import Normalizer
+from tdhd_rl.modules.normalization import ActionFrame, Normalizer
 from tdhd_rl.modules.prefix_encoder import KV_CACHE, NORM_STATE, PREFIX_MASK, PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler
 
-__all__ = ["FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
+__all__ = ["PADDING_MODES", "FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
 
 
 class FlowMatchingPolicy(TensorDictSequential):
@@ -34,6 +34,8 @@ class FlowMatchingPolicy(TensorDictSequential):
         super().__init__(encoder, sampler)
         self.config = config
         self.action_normalizer = action_normalizer
+        #: which action dims are predicted relative to the state (``config.delta_action_dims``)
+        self.action_frame = ActionFrame(config.delta_action_dims, config.delta_state_dims)
 
     @property
     def encoder(self) -> PrefixEncoder:
@@ -48,10 +50,11 @@ class FlowMatchingPolicy(TensorDictSequential):
         return self.encoder.tokenizer
 
     def unnormalizer(self, **kwargs):
-        """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with this policy's action statistics."""
+        """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with this policy's action statistics
+        and action frame (relative dims are made absolute against the observed state)."""
         from tdhd_rl.transforms.unnormalize import UnnormalizeChunk
 
-        return UnnormalizeChunk(self.action_normalizer, **kwargs)
+        return UnnormalizeChunk(self.action_normalizer, action_frame=self.action_frame, **kwargs)
 
 
 def make_policy(
@@ -85,19 +88,31 @@ def make_policy(
     return FlowMatchingPolicy(config, encoder, sampler, action_norm)
 
 
+PADDING_MODES = ("mask", "hold")  #: what FlowMatchingLoss does with the steps past an episode end
+
+
 class FlowMatchingLoss(nn.Module):
     """Flow-matching BC loss: ``x_tau = tau z + (1 - tau) A``, target ``z - A``, MSE over the
     valid chunk steps: ``"action_is_pad"`` marks the steps past an episode end, which repeat the
-    episode's last action as expert input and are left out of the loss.
+    episode's last action as expert input and are left out of the loss. With delta actions
+    (``config.delta_action_dims``) the target is taken relative to ``("observation", "state")``.
     ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
 
     Reads the observation keys, ``("vla_action", "chunk")`` (unnormalized target actions
     ``[B, H, A]``) and optionally ``"action_is_pad"`` ``[B, H]``; returns ``TensorDict(loss=...)``.
+
+    ``padding="hold"`` trains the padded steps too, with the held last action as their target
+    (Diffusion Policy's edge padding): at inference every chunk step is sampled, and a step the
+    loss never saw is unconstrained, yet the valid steps attend to it. With episodes not much
+    longer than H (most samples padded) masking leaves a large part of every chunk free.
     """
 
-    def __init__(self, policy: FlowMatchingPolicy, *, generator: torch.Generator | None = None):
+    def __init__(self, policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None):
         super().__init__()
+        if padding not in PADDING_MODES:
+            raise ValueError(f"padding must be one of {PADDING_MODES}, got {padding!r}.")
         self.policy = policy
+        self.padding = padding
         a, b = policy.config.time_beta
         self.time_dist = torch.distributions.Beta(torch.tensor(a), torch.tensor(b))
         self.generator = generator
@@ -105,7 +120,8 @@ class FlowMatchingLoss(nn.Module):
     def forward(self, batch: TensorDictBase) -> TensorDict:
         policy = self.policy
         td = policy.encoder(batch.select(*policy.encoder.in_keys, strict=False).copy())
-        target = policy.action_normalizer.normalize(batch.get(keys.CHUNK).float())  # [B, H, A]
+        chunk = policy.action_frame.to_delta(batch.get(keys.CHUNK).float(), batch.get(keys.STATE, None))
+        target = policy.action_normalizer.normalize(chunk)  # [B, H, A]
         n = target.shape[0]
         pad = batch.get(keys.ACTION_IS_PAD, None)
         valid = torch.ones(target.shape[:2], dtype=torch.bool, device=target.device) if pad is None else ~pad.reshape(target.shape[:2])
@@ -115,6 +131,8 @@ class FlowMatchingLoss(nn.Module):
             last = (valid.sum(-1) - 1).clamp_min(0)
             held = target.gather(1, last.view(n, 1, 1).expand(n, 1, target.shape[-1]))
             target = torch.where(valid.unsqueeze(-1), target, held)
+            if self.padding == "hold":
+                valid = torch.ones_like(valid)
         target = target.unsqueeze(1)  # one sample per example: K = 1
         noise = torch.randn(target.shape, generator=self.generator).to(target)
         u = torch.rand(n, 1, generator=self.generator)

@@ -19,20 +19,41 @@ class UnnormalizeChunk(Transform):
     env stack between the executor and the strategy:
     ``Compose(ChunkExecutor(horizon=H), UnnormalizeChunk(normalizer), TDHDTransform(...))``.
 
+    A policy trained with delta actions (``PolicyConfig.delta_action_dims``) predicts some dims
+    relative to the state it observed; ``action_frame`` adds that state (read at ``state_key``
+    from the same tensordict) back, so the executed chunk is absolute either way.
+
     Args:
         normalizer: a :class:`tdhd_rl.modules.normalization.Normalizer` (``policy.action_normalizer``).
+
+    Keyword Args:
+        action_frame: a :class:`tdhd_rl.modules.normalization.ActionFrame` (``policy.action_frame``);
+            None for absolute actions. ``policy.unnormalizer()`` passes both.
+        state_key: where the observed state is. Defaults to ``("observation", "state")``.
     """
 
-    def __init__(self, normalizer, *, chunk_key: NestedKey = keys.CHUNK):
+    def __init__(self, normalizer, *, action_frame=None, chunk_key: NestedKey = keys.CHUNK,
+                 state_key: NestedKey = keys.STATE):
         super().__init__()
         self.normalizer = normalizer
+        self.action_frame = action_frame
         self.chunk_key = chunk_key
+        self.state_key = state_key
 
     def _unnormalize(self, tensordict: TensorDictBase) -> TensorDictBase:
         chunk = tensordict.get(self.chunk_key, None)
         if chunk is None:
             raise KeyError(f"UnnormalizeChunk expected a chunk at {self.chunk_key!r}.")
-        tensordict.set(self.chunk_key, self.normalizer.unnormalize(chunk))
+        chunk = self.normalizer.unnormalize(chunk)
+        if self.action_frame is not None and not self.action_frame.is_absolute:
+            state = tensordict.get(self.state_key, None)
+            if state is None:
+                raise KeyError(
+                    f"UnnormalizeChunk: the policy predicts delta actions; it needs the observed "
+                    f"state at {self.state_key!r}."
+                )
+            chunk = self.action_frame.to_absolute(chunk, state)
+        tensordict.set(self.chunk_key, chunk)
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -1,0 +1,11 @@
+# TDHD thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
+#   checkpoint=runs/pi0_delta_hold/policy.pt data_dir=data/needle split=test
+#   observations=1024 quantile=0.95 seed=0
+# on those chunks the rule picks a mean executed length of 16.78 steps.
+_target_: tdhd_rl.transforms.TDHDTransform
+theta_abs: 0.109093
+r_thresh: 1.49955
+s_min: 5
+s_max: 25
+xi: 1.0e-06
+num_samples: 2

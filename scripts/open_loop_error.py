@@ -1,0 +1,96 @@
+"""Open-loop error of a policy on demonstration frames: how far its chunk is from the expert's.
+
+For every ``--every``-th frame of the first ``--episodes`` episodes of a split, draw ``--samples``
+chunks (independent noises) and compare the left TCP target of chunk step k with the expert's
+action k steps later, in mm. Printed per chunk step k (median over frames of the samples' mean
+error) and per phase of the episode (first / middle / last third): the sample mean's distance
+to the expert ("bias") and the samples' spread around their mean. A policy that is precise
+open-loop has a small bias at k = 0, where the expert's action is within ~2 mm of the measured
+TCP. (docs/results.md uses it to find the masked-padding error.)
+
+    python scripts/open_loop_error.py --checkpoint checkpoints/pi0_needle.pt --data-dir data/needle \\
+        --task needle_reach --split test --episodes 16
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from tdhd_rl import keys
+from tdhd_rl.data.dataset import episode_files
+from tdhd_rl.data.hdf5 import read_episode
+from tdhd_rl.modules import load_policy
+
+STEPS = (0, 5, 15, 30)  #: chunk steps k reported
+
+
+def chunks(policy, episode: TensorDict, t: int, samples: int) -> np.ndarray:
+    """``samples`` absolute chunks ``[samples, H, A]`` from the observation at frame ``t``."""
+    obs = TensorDict({keys.camera_key(c): episode[t][keys.camera_key(c)] for c in policy.config.cameras}, [])
+    obs[keys.STATE] = episode[t][keys.STATE]
+    obs = obs.unsqueeze(0).expand(samples).clone()
+    obs[keys.INSTRUCTION] = NonTensorStack(*[episode[keys.INSTRUCTION][t]] * samples)
+    with torch.no_grad():
+        out = policy(obs)
+    chunk = policy.action_normalizer.unnormalize(out[keys.SAMPLES][:, 0])
+    return policy.action_frame.to_absolute(chunk, obs[keys.STATE]).numpy()
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data-dir", required=True)
+    p.add_argument("--task", default="needle_reach")
+    p.add_argument("--split", default="test", choices=["train", "test"])
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--every", type=int, default=4, help="every n-th frame")
+    p.add_argument("--samples", type=int, default=8, help="noise samples per frame")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=None, help="also write the numbers here")
+    args = p.parse_args(argv)
+    for name in ("episodes", "every", "samples", "threads"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    torch.set_num_threads(args.threads)
+    policy = load_policy(args.checkpoint).eval()
+    policy.sampler.num_samples = 1
+    files = episode_files(args.data_dir, [args.task], args.split)[: args.episodes]
+    if not files:
+        raise FileNotFoundError(f"no {args.split} episodes of {args.task} under {args.data_dir}")
+    per_k = {k: [] for k in STEPS}
+    phases = {name: {"bias": [], "spread": []} for name in ("start", "middle", "end")}
+    for path in files:
+        episode = read_episode(path)
+        actions = episode[keys.ACTION][:, :3].numpy()
+        n = actions.shape[0]
+        for t in range(0, n, args.every):
+            left = chunks(policy, episode, t, args.samples)[:, :, :3]
+            for k in STEPS:
+                if t + k < n and k < left.shape[1]:
+                    per_k[k].append(float(np.linalg.norm(left[:, k] - actions[t + k], axis=-1).mean() * 1000))
+            mean = left[:, 0].mean(0)
+            phase = ("start", "middle", "end")[min(2, 3 * t // n)]
+            phases[phase]["bias"].append(float(np.linalg.norm(mean - actions[t]) * 1000))
+            phases[phase]["spread"].append(float(np.linalg.norm(left[:, 0] - mean, axis=-1).mean() * 1000))
+    summary = {
+        "checkpoint": args.checkpoint, "task": args.task, "split": args.split, "episodes": len(files),
+        "per_k_median_mm": {k: float(np.median(v)) for k, v in per_k.items() if v},
+        "k0_by_phase_median_mm": {name: {m: float(np.median(v)) for m, v in d.items() if v} for name, d in phases.items()},
+    }
+    print(f"{args.checkpoint} on {len(files)} {args.split} episodes of {args.task} (left TCP target, mm):")
+    for k, v in summary["per_k_median_mm"].items():
+        print(f"  chunk step k={k:2d}: median error {v:5.2f}")
+    for name, d in summary["k0_by_phase_median_mm"].items():
+        print(f"  k=0, {name:6s} of the episode: bias {d.get('bias', float('nan')):5.2f}  spread {d.get('spread', float('nan')):5.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=1)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
