@@ -23,8 +23,11 @@ def test_every_strategy_config_instantiates(option, cls):
 
 
 def test_strategy_configs_cover_the_group():
+    # the shipped options; `python -m tdhd_rl.calibrate out=conf/strategy/<name>.yaml` adds more
     options = {p.stem for p in (Path(CONF) / "strategy").glob("*.yaml")}
-    assert options == {"tdhd", "tdhd_pi0_needle", "tdhd_pi0_tissue", "fixed", "fixed_smax", *(f"fixed_s{s}" for s in (5, 10, 15, 20, 25))}
+    assert options >= {"tdhd", "tdhd_pi0_needle", "tdhd_pi0_tissue", "fixed", "fixed_smax", *(f"fixed_s{s}" for s in (5, 10, 15, 20, 25))}
+    for name in options:
+        assert isinstance(instantiate(demo_cfg(f"strategy={name}").strategy), (TDHDTransform, FixedHorizon)), name
 
 
 def test_demo_tdhd_lengths_vary(capsys):

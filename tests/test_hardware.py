@@ -78,15 +78,20 @@ def hold_action(td) -> torch.Tensor:
 
 
 # -- specs --------------------------------------------------------------------------------------
+#: tests that are not about timing run the real-time watchdog with a timeout a loaded machine
+#: cannot trip (a rendered step of a SerialEnv pair can take longer than two control periods)
+NOT_TIMED = {"watchdog_timeout": 5.0}
+
+
 @pytest.mark.parametrize("task", ["needle_reach", "tissue_reach"])
 def test_check_env_specs(task):
-    env = make_sim_hardware_env(task, config={"max_steps": 6})
+    env = make_sim_hardware_env(task, config={"max_steps": 6, **NOT_TIMED})
     check_env_specs(env)
     env.close()
 
 
 def test_check_env_specs_serial():
-    env = SerialEnv(2, [lambda s=s: make_sim_hardware_env("needle_reach", config={"max_steps": 4}, seed=s) for s in (0, 1)])
+    env = SerialEnv(2, [lambda s=s: make_sim_hardware_env("needle_reach", config={"max_steps": 4, **NOT_TIMED}, seed=s) for s in (0, 1)])
     check_env_specs(env)
     env.close()
 
@@ -444,7 +449,7 @@ def test_paced_loop_runs_at_control_rate():
 # -- behaviour, recording, context manager ------------------------------------------------------------
 def test_tcp_command_tracks_like_the_simulator():
     """A TCP target 2 cm away: the hardware env moves there at the simulator's TCP speed limit."""
-    env = make_sim_hardware_env("needle_reach", config={"max_steps": 60})
+    env = make_sim_hardware_env("needle_reach", config={"max_steps": 60, **NOT_TIMED})
     td = env.reset()
     start = td["observation", "tcp_pose"][0:3].clone()
     action = hold_action(td)
@@ -460,7 +465,7 @@ def test_record_episode_round_trip(tmp_path):
     from tdhd_rl.data.hdf5 import read_episode
     from tdhd_rl.envs.hardware.record import KeyboardTeleop, record_episode
 
-    env = make_sim_hardware_env("needle_reach", config={"max_steps": 25})
+    env = make_sim_hardware_env("needle_reach", config={"max_steps": 25, **NOT_TIMED})
     r, w = os.pipe()
     os.write(w, b"dddddd")
     path = record_episode(env, KeyboardTeleop(r, step=0.002), tmp_path / "episode_0.hdf5")
