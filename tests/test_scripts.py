@@ -2,6 +2,7 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
 from PIL import Image
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -66,3 +67,19 @@ def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys):
     assert summary["episodes"] == 1 and summary["per_k_median_mm"][0] > 0
     # one sample per frame has no spread around its own mean
     assert all(d["spread"] == 0.0 for d in summary["k0_by_phase_median_mm"].values())
+
+
+def test_reach_approach_reports_the_closest_approach(capsys):
+    from tdhd_rl.modules import make_policy, save_policy
+    import tempfile
+
+    script = load_script("reach_approach")
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = save_policy(make_policy({"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1,
+                                        "heads": 2, "head_dim": 8}, seed=0), f"{tmp}/p.pt")
+        summary = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "8", "--threads", "1"])
+    row = summary["episodes"][0]
+    assert "closest" in capsys.readouterr().out
+    # an untrained policy does not reach; the closest approach is a real distance, split into xy and z
+    assert not row["reached"] and row["steps"] == 150
+    assert row["closest_mm"] == pytest.approx((row["xy_mm"] ** 2 + row["z_mm"] ** 2) ** 0.5, rel=1e-6)

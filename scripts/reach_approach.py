@@ -1,0 +1,84 @@
+"""How close a policy's left TCP gets to the needle in ``needle_reach`` episodes, and from where.
+
+Runs a checkpoint with a fixed horizon ``--s`` on ``--episodes`` episodes (seeds from ``--seed``,
+privileged simulator state on) and prints, per episode, whether it reached and the TCP's
+closest approach to the needle midpoint: distance, its horizontal part (xy) and its height
+above the midpoint (z). A reach that fails with a small z and a large xy came down beside the
+needle; one with a large z never descended.
+
+    python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --s 10
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+
+from tdhd_rl import keys
+from tdhd_rl.envs import TASKS, make_env
+from tdhd_rl.envs.tasks.needle import needle_frame
+from tdhd_rl.modules import load_policy
+
+
+def episode(policy, seed: int, s: int) -> dict:
+    env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size))
+    td = env.reset()
+    best, steps, reached = None, 0, False
+    max_steps = TASKS["needle_reach"].max_steps
+    while steps < max_steps and not reached:
+        with torch.no_grad():
+            out = policy(td.clone())
+        chunk = policy.action_frame.to_absolute(policy.action_normalizer.unnormalize(out[keys.SAMPLES][0]), td[keys.STATE])
+        for action in chunk[:s]:
+            td = env.step(td.set(keys.ACTION, action))["next"]
+            steps += 1
+            tcp, _ = env.scene.tcp_pose("left")
+            offset = tcp - needle_frame(env.scene)["midpoint"]
+            if best is None or np.linalg.norm(offset) < np.linalg.norm(best):
+                best = offset
+            reached = bool(td[keys.SUCCESS, "reach"])
+            if reached or steps >= max_steps:
+                break
+    env.close()
+    return {"seed": seed, "reached": reached, "steps": steps, "closest_mm": float(np.linalg.norm(best) * 1000),
+            "xy_mm": float(np.linalg.norm(best[:2]) * 1000), "z_mm": float(best[2] * 1000)}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=1000, help="first evaluation seed")
+    p.add_argument("--s", type=int, default=10, help="executed steps per chunk")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=None, help="also write the episodes here")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
+    torch.set_num_threads(args.threads)
+    policy = load_policy(args.checkpoint).eval()
+    policy.sampler.num_samples = 1
+    if not 1 <= args.s <= policy.config.horizon:
+        p.error(f"--s must be in [1, {policy.config.horizon}], got {args.s}")
+    rows = []
+    for i in range(args.episodes):
+        row = episode(policy, args.seed + i, args.s)
+        rows.append(row)
+        print(f"seed {row['seed']}: reached {row['reached']!s:5} in {row['steps']:3d} steps; closest "
+              f"{row['closest_mm']:5.1f} mm (xy {row['xy_mm']:5.1f}, z {row['z_mm']:5.1f})", flush=True)
+    summary = {"checkpoint": args.checkpoint, "s": args.s, "episodes": rows,
+               "reach_rate": float(np.mean([r["reached"] for r in rows])),
+               "median_xy_mm": float(np.median([r["xy_mm"] for r in rows])),
+               "median_xy_failed_mm": float(np.median([r["xy_mm"] for r in rows if not r["reached"]] or [np.nan]))}
+    print(f"reached {summary['reach_rate']:.0%}; closest approach median xy {summary['median_xy_mm']:.1f} mm "
+          f"(failed episodes: {summary['median_xy_failed_mm']:.1f} mm)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=1)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
