@@ -21,6 +21,7 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 
 from tdhd_rl import keys
+from tdhd_rl._io import write_text_atomic
 from tdhd_rl.data.dataset import episode_files
 from tdhd_rl.data.hdf5 import read_episode
 from tdhd_rl.modules import load_policy
@@ -35,9 +36,8 @@ def chunks(policy, episode: TensorDict, t: int, samples: int) -> np.ndarray:
     obs = obs.unsqueeze(0).expand(samples).clone()
     obs[keys.INSTRUCTION] = NonTensorStack(*[episode[keys.INSTRUCTION][t]] * samples)
     with torch.no_grad():
-        out = policy(obs)
-    chunk = policy.action_normalizer.unnormalize(out[keys.SAMPLES][:, 0])
-    return policy.action_frame.to_absolute(chunk, obs[keys.STATE]).numpy()
+        out = policy.unnormalizer(chunk_key=keys.SAMPLES)(policy(obs))  # absolute, in the env's units
+    return out[keys.SAMPLES][:, 0].numpy()
 
 
 def main(argv=None) -> dict:
@@ -87,8 +87,7 @@ def main(argv=None) -> dict:
     for name, d in summary["k0_by_phase_median_mm"].items():
         print(f"  k=0, {name:6s} of the episode: bias {d.get('bias', float('nan')):5.2f}  spread {d.get('spread', float('nan')):5.2f}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(summary, f, indent=1)
+        write_text_atomic(args.json, json.dumps(summary, indent=1))
     return summary
 
 

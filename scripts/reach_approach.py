@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from tdhd_rl import keys
+from tdhd_rl._io import write_text_atomic
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.envs.tasks.needle import needle_frame
 from tdhd_rl.modules import load_policy
@@ -25,12 +26,12 @@ from tdhd_rl.modules import load_policy
 def episode(policy, seed: int, s: int) -> dict:
     env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size))
     td = env.reset()
+    unnormalize = policy.unnormalizer()  # the chunk in the env's units, TCP positions absolute
     best, steps, reached = None, 0, False
     max_steps = TASKS["needle_reach"].max_steps
     while steps < max_steps and not reached:
         with torch.no_grad():
-            out = policy(td.clone())
-        chunk = policy.action_frame.to_absolute(policy.action_normalizer.unnormalize(out[keys.SAMPLES][0]), td[keys.STATE])
+            chunk = unnormalize(policy(td.clone()))[keys.CHUNK]
         for action in chunk[:s]:
             td = env.step(td.set(keys.ACTION, action))["next"]
             steps += 1
@@ -75,8 +76,7 @@ def main(argv=None) -> dict:
     print(f"reached {summary['reach_rate']:.0%}; closest approach median xy {summary['median_xy_mm']:.1f} mm "
           f"(failed episodes: {summary['median_xy_failed_mm']:.1f} mm)")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(summary, f, indent=1)
+        write_text_atomic(args.json, json.dumps(summary, indent=1))
     return summary
 
 

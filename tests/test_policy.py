@@ -102,13 +102,19 @@ def test_gradients_reach_every_parameter(variant):
     assert missing == []
 
 
-def test_padding_is_masked():
-    policy = make_policy(TINY, seed=0)
+def padded_batch():
+    """Two samples whose chunks end after 4 of their 8 steps."""
     batch = observations(2)
     batch[keys.CHUNK] = torch.randn(2, 8, 14)
     pad = torch.zeros(2, 8, dtype=torch.bool)
     pad[:, 4:] = True
     batch[keys.ACTION_IS_PAD] = pad
+    return batch
+
+
+def test_padding_is_masked():
+    policy = make_policy(TINY, seed=0)
+    batch = padded_batch()
     loss = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
     a = loss(batch)["loss"]
     batch[keys.CHUNK][:, 4:] = 1e3  # garbage past the episode end must not matter
@@ -118,11 +124,7 @@ def test_padding_is_masked():
 
 def test_hold_padding_trains_the_held_last_action():
     policy = make_policy(TINY, seed=0)
-    batch = observations(2)
-    batch[keys.CHUNK] = torch.randn(2, 8, 14)
-    pad = torch.zeros(2, 8, dtype=torch.bool)
-    pad[:, 4:] = True
-    batch[keys.ACTION_IS_PAD] = pad
+    batch = padded_batch()
     hold = FlowMatchingLoss(policy, padding="hold", generator=torch.Generator().manual_seed(0))(batch)["loss"]
     # the same as an unpadded chunk that holds its last valid action past the end
     held = batch.clone()

@@ -69,15 +69,13 @@ def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys):
     assert all(d["spread"] == 0.0 for d in summary["k0_by_phase_median_mm"].values())
 
 
-def test_reach_approach_reports_the_closest_approach(capsys):
+def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
     from tdhd_rl.modules import make_policy, save_policy
-    import tempfile
 
     script = load_script("reach_approach")
-    with tempfile.TemporaryDirectory() as tmp:
-        ckpt = save_policy(make_policy({"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1,
-                                        "heads": 2, "head_dim": 8}, seed=0), f"{tmp}/p.pt")
-        summary = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "8", "--threads", "1"])
+    ckpt = save_policy(make_policy({"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1,
+                                    "heads": 2, "head_dim": 8}, seed=0), tmp_path / "p.pt")
+    summary = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "8", "--threads", "1"])
     row = summary["episodes"][0]
     assert "closest" in capsys.readouterr().out
     # an untrained policy does not reach; the closest approach is a real distance, split into xy and z
