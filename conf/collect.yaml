@@ -11,6 +11,11 @@ perturb:                    # demonstrations with recoveries (tdhd_rl.envs.Pertu
   rate: 0.0                 # per step and open-jawed arm: probability of a one-step target offset
   scale: 0.003              # offset std [m] (sideways; upward only), limited by the safety filter
   start_steps: 0            # offset every open-jawed arm in the first steps (varied start states)
+takeover:                   # demonstrations from a learned policy's states (tdhd_rl.envs.PolicyTakeover)
+  checkpoint: null          # a policy.pt: it drives the first k steps (k uniform in [0, max_step]), the expert the rest;
+                            # only the expert's part is kept (attrs takeover_step, takeover_checkpoint)
+  max_step: 60              # an integer, or per task: {needle_reach: 70, needle_pick: 15, needle_regrasp: 40}
+  execute: 10               # actions executed per predicted chunk while the policy drives
 max_attempts: 5             # attempts per episode before giving up on it
 workers: 2                  # parallel processes (spawned)
 export_lerobot: null        # a folder: also export each split as a torchrl LeRobot cache

@@ -23,6 +23,7 @@ augment_shift: 4           # random-shift image augmentation [px] (0: off)
 padding: mask              # steps past an episode end: mask (left out of the loss) or hold (trained to hold the last action)
 stride: 1                  # keep every stride-th frame of each episode
 storage: memory            # or a folder for a disk-backed memmap storage
+init_from: null            # a policy.pt to fine-tune (its weights, statistics, vocabulary; same policy group)
 resume: true               # continue the run in out_dir if it has a checkpoint
 threads: 2
 hydra:

@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -35,7 +36,7 @@ def episode_seed(cfg, task_index: int, attempt: int, index: int) -> int:
 def collect_one(job: tuple) -> dict:
     """Record episode ``index`` of ``task``: expert attempts until one succeeds (worker side)."""
     from tdhd_rl.data import episode_from_rollout, write_episode
-    from tdhd_rl.envs import PerturbedExpert, make_env, make_expert
+    from tdhd_rl.envs import PerturbedExpert, PolicyTakeover, make_env, make_expert
 
     cfg, task_index, task, index = job
     torch.set_num_threads(1)
@@ -43,13 +44,24 @@ def collect_one(job: tuple) -> dict:
     if env is None:
         env = _ENVS[task] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]))
     expert = make_expert(env)
+    takeover = cfg["takeover"]
+    chunk_policy = _takeover_policy(takeover) if takeover["checkpoint"] else None
     for attempt in range(int(cfg["max_attempts"])):
         seed = episode_seed(cfg, task_index, attempt, index)
         env.set_seed(seed)
-        policy = expert
-        if cfg["perturb"]["rate"] > 0 or cfg["perturb"]["start_steps"] > 0:
+        policy, start, extra = expert, 0, {}
+        if chunk_policy is not None:
+            # the learned policy drives for a random number of steps, then the expert takes over
+            start = int(np.random.default_rng(seed).integers(0, takeover_limit(takeover, task) + 1))
+            policy = PolicyTakeover(expert, chunk_policy, takeover_step=start, execute=int(takeover["execute"]))
+            extra = dict(takeover_checkpoint=str(takeover["checkpoint"]), takeover_step=start,
+                         takeover_execute=int(takeover["execute"]))
+        elif cfg["perturb"]["rate"] > 0 or cfg["perturb"]["start_steps"] > 0:
             policy = PerturbedExpert(expert, seed=seed, **cfg["perturb"])
         rollout = env.rollout(env.max_steps, policy)
+        if rollout.shape[0] <= start:
+            continue  # the episode ended while the learned policy drove: nothing of the expert's to keep
+        rollout = rollout[start:]
         if bool(rollout["next", keys.SUCCESS, env.stages[-1]].any()):
             episode = episode_from_rollout(rollout, env.stages)
             split = "train" if index < round(cfg["train_fraction"] * cfg["episodes_per_task"]) else "test"
@@ -59,10 +71,30 @@ def collect_one(job: tuple) -> dict:
                 attrs=dict(task=task, suite=cfg["suite"], seed=seed, split=split, episode=index,
                            instruction=episode["language_instruction"][0], stages=list(env.stages),
                            perturb_rate=cfg["perturb"]["rate"], perturb_scale=cfg["perturb"]["scale"],
-                           perturb_start_steps=cfg["perturb"]["start_steps"]),
+                           perturb_start_steps=cfg["perturb"]["start_steps"], **extra),
             )
             return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
+
+
+def takeover_limit(takeover: dict, task: str) -> int:
+    """The largest takeover step for ``task``: ``takeover.max_step``, an integer or a mapping
+    from task to integer."""
+    limit = takeover["max_step"]
+    return int(limit[task]) if isinstance(limit, dict) else int(limit)
+
+
+def _takeover_policy(takeover: dict):
+    """The learned policy of ``takeover.checkpoint`` as a chunk callable (one per worker)."""
+    from tdhd_rl.modules import load_policy
+
+    key = ("takeover", str(takeover["checkpoint"]))
+    if key not in _ENVS:
+        policy = load_policy(takeover["checkpoint"]).eval()
+        policy.sampler.num_samples = 1
+        unnormalize = policy.unnormalizer()  # absolute TCP targets in the env's units
+        _ENVS[key] = lambda td: unnormalize(policy(td))
+    return _ENVS[key]
 
 
 def plan(cfg) -> list[tuple]:
@@ -108,6 +140,25 @@ def validate(cfg) -> None:
         raise ValueError(f"perturb.rate must be in [0, 1], got {cfg['perturb']['rate']!r}.")
     if not 0.0 <= cfg["perturb"]["scale"] <= 0.05:
         raise ValueError(f"perturb.scale must be in [0, 0.05] m, got {cfg['perturb']['scale']!r}.")
+    takeover = dict(cfg.get("takeover") or {})
+    cfg["takeover"] = {"checkpoint": takeover.get("checkpoint"), "max_step": takeover.get("max_step", 60),
+                       "execute": takeover.get("execute", 10)}
+    takeover = cfg["takeover"]
+    if takeover["checkpoint"] is not None:
+        if not Path(takeover["checkpoint"]).is_file():
+            raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+        if cfg["perturb"]["rate"] > 0 or cfg["perturb"]["start_steps"] > 0:
+            raise ValueError("takeover.checkpoint and perturb.* both set: choose one way of leaving the expert's path.")
+        execute = takeover["execute"]
+        if isinstance(execute, bool) or not isinstance(execute, int) or execute < 1:
+            raise ValueError(f"takeover.execute must be a positive integer, got {execute!r}.")
+        limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
+        for task in cfg["tasks"]:
+            if task not in limits:
+                raise ValueError(f"takeover.max_step has no entry for task {task!r} (it has {sorted(limits)}).")
+            limit = limits[task]
+            if isinstance(limit, bool) or not isinstance(limit, int) or limit < 0:
+                raise ValueError(f"takeover.max_step for {task} must be a non-negative integer, got {limit!r}.")
     if not isinstance(cfg["max_attempts"], int) or not 1 <= cfg["max_attempts"] <= 10:
         raise ValueError(f"max_attempts must be an integer in [1, 10], got {cfg['max_attempts']!r}.")
 

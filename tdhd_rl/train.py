@@ -45,6 +45,8 @@ def validate(cfg: dict) -> None:
         raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
     if not cfg["lr"] > 0:
         raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
+    if cfg.get("init_from") and cfg.get("resume") and (Path(cfg["out_dir"]) / CHECKPOINT).exists():
+        log.info("init_from is ignored: resuming the run in %s", cfg["out_dir"])
     if cfg.get("padding", "mask") not in PADDING_MODES:
         raise ValueError(f"padding must be one of {PADDING_MODES}, got {cfg.get('padding')!r}.")
     logger = cfg.get("logger", "csv")
@@ -104,17 +106,24 @@ class Trainer:
         self.test_set = EpisodeDataset(test_files, horizon, stride=cfg["stride"]) if test_files else None
         texts = self.train_set.instructions + (self.test_set.instructions if self.test_set else [])
         config = PolicyConfig(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
-        frame = ActionFrame(config.delta_action_dims, config.delta_state_dims)
-        # absolute actions: the statistics of every action; delta actions: of every valid chunk
-        # step relative to its sample's state (what the policy is trained to output)
-        targets = self.train_set.actions() if frame.is_absolute else self.train_set.delta_targets(frame)
-        self.policy = make_policy(
-            config,
-            action_stats=compute_stats(targets),
-            state_stats=compute_stats(self.train_set.states()),
-            tokenizer=InstructionTokenizer(texts),
-            seed=cfg["seed"],
-        )
+        if cfg.get("init_from"):
+            # fine-tuning: weights, statistics and vocabulary of a trained policy
+            self.policy = _init_from(cfg["init_from"], config)
+            unknown = sorted({w for t in texts for w in self.policy.tokenizer.split(t)} - set(self.policy.tokenizer.words))
+            if unknown:
+                raise ValueError(f"init_from={cfg['init_from']}: its vocabulary lacks the words {unknown} of these instructions.")
+        else:
+            frame = ActionFrame(config.delta_action_dims, config.delta_state_dims)
+            # absolute actions: the statistics of every action; delta actions: of every valid chunk
+            # step relative to its sample's state (what the policy is trained to output)
+            targets = self.train_set.actions() if frame.is_absolute else self.train_set.delta_targets(frame)
+            self.policy = make_policy(
+                config,
+                action_stats=compute_stats(targets),
+                state_stats=compute_stats(self.train_set.states()),
+                tokenizer=InstructionTokenizer(texts),
+                seed=cfg["seed"],
+            )
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         self.data_gen = torch.Generator().manual_seed(cfg["seed"])
@@ -211,6 +220,21 @@ class Trainer:
                 self.save()
         bar.close()
         return {"step": self.step, **last}
+
+
+def _init_from(path, config: PolicyConfig):
+    """The policy saved at ``path`` (a ``policy.pt``), checked against the run's policy config."""
+    from tdhd_rl.modules import load_policy
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"init_from={path} does not exist (a policy.pt written by python -m tdhd_rl.train).")
+    policy = load_policy(path).train()
+    mine, theirs = config.to_dict(), policy.config.to_dict()
+    differ = {k: (mine[k], theirs[k]) for k in mine if mine[k] != theirs.get(k)}
+    if differ:
+        raise ValueError(f"init_from={path} was trained with another policy config; (this run, the checkpoint): {differ}. "
+                         f"Pick the policy group it was trained with.")
+    return policy
 
 
 def run(cfg) -> dict:

@@ -132,6 +132,88 @@ def test_perturbed_demonstrations_keep_the_expert_label(tmp_path):
     assert meta["perturb_rate"] == 0.1 and meta["perturb_start_steps"] == 2
 
 
+def test_policy_takeover_drives_then_hands_over_to_the_expert():
+    from tdhd_rl.envs import EXPERT_DRIVING, PolicyTakeover
+
+    env = make_env("needle_reach", privileged=True, image_size=(16, 16), seed=3)
+    expert = make_expert(env)
+    calls = []
+
+    def chunk_policy(td):
+        # the expert's action now, then 1 mm further along x at every chunk step
+        calls.append(td[keys.STATE].clone())
+        chunk = expert(td.clone())[keys.ACTION].expand(8, 14).clone()
+        chunk[:, 0] += 0.001 * torch.arange(8)
+        return td.set(keys.CHUNK, chunk)
+
+    policy = PolicyTakeover(expert, chunk_policy, takeover_step=5, execute=3)
+    rollout = env.rollout(12, policy, break_when_any_done=False)
+    assert rollout[EXPERT_DRIVING].tolist() == [False] * 5 + [True] * 7
+    assert len(calls) == 2  # a chunk at step 0 and one at step 3
+    x = rollout[keys.ACTION][:5, 0]
+    torch.testing.assert_close(x[1:3] - x[0], torch.tensor([0.001, 0.002]))  # chunk steps 0, 1, 2 ...
+    torch.testing.assert_close(x[4] - x[3], torch.tensor(0.001))             # ... then 0, 1 of the next
+    for t in range(5, 12):  # from the takeover on: the expert's action on the state it sees
+        torch.testing.assert_close(rollout[keys.ACTION][t], expert(rollout[t].clone())[keys.ACTION])
+    env.close()
+    with pytest.raises(ValueError, match="execute must be an integer >= 1, got 0"):
+        PolicyTakeover(expert, chunk_policy, takeover_step=5, execute=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    from tdhd_rl.modules import make_policy, save_policy
+
+    tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
+                horizon=8, num_steps=2, tokens_per_view=4, delta_action_dims=[0, 1, 2, 7, 8, 9],
+                delta_state_dims=[12, 13, 14, 18, 19, 20])
+    return str(save_policy(make_policy(tiny, seed=0), tmp_path_factory.mktemp("ckpt") / "policy.pt"))
+
+
+def test_takeover_demonstrations_keep_only_the_experts_part(tmp_path, tiny_checkpoint):
+    clean = tmp_path / "clean"
+    run(small_cfg(clean, tasks=["needle_reach"], episodes_per_task=1))
+    # takeover at step 0: the policy never drives, so the episode is the clean one
+    at0 = tmp_path / "at0"
+    run(small_cfg(at0, tasks=["needle_reach"], episodes_per_task=1,
+                  takeover=dict(checkpoint=tiny_checkpoint, max_step=0, execute=4)))
+    a = read_episode(clean / "needle_reach" / "episode_0.hdf5")
+    b = read_episode(at0 / "needle_reach" / "episode_0.hdf5")
+    assert torch.equal(a[keys.ACTION], b[keys.ACTION])
+    assert b.get_non_tensor("meta")["takeover_step"] == 0
+    # later takeovers: the file starts at the policy's state and ends in the expert's success
+    late = tmp_path / "late"
+    summary = run(small_cfg(late, tasks=["needle_reach", "needle_pick"], episodes_per_task=2,
+                            takeover=dict(checkpoint=tiny_checkpoint, max_step={"needle_reach": 12, "needle_pick": 3}, execute=4)))
+    for task, limit in (("needle_reach", 12), ("needle_pick", 3)):
+        assert summary["tasks"][task]["on_disk"] == 2
+        for i in range(2):
+            ep = read_episode(late / task / f"episode_{i}.hdf5")
+            meta = ep.get_non_tensor("meta")
+            assert 0 <= meta["takeover_step"] <= limit and meta["takeover_execute"] == 4
+            assert meta["takeover_checkpoint"] == tiny_checkpoint
+            assert bool(ep["next", keys.SUCCESS, task.split("_")[1]][-1])
+    starts = [read_episode(late / "needle_reach" / f"episode_{i}.hdf5") for i in range(2)]
+    moved = [ep for ep in starts if ep.get_non_tensor("meta")["takeover_step"] > 0]
+    assert moved, "no episode drew a takeover step > 0"
+    for ep in moved:  # the untrained policy moved the instruments off the reset pose
+        assert not torch.allclose(ep[keys.STATE][0], a[keys.STATE][0])
+
+
+@pytest.mark.parametrize("takeover, match", [
+    (dict(checkpoint="missing.pt"), "takeover.checkpoint missing.pt does not exist"),
+    (dict(execute=0), "takeover.execute must be a positive integer, got 0"),
+    (dict(max_step={"needle_reach": 10}), "takeover.max_step has no entry for task 'needle_pick'"),
+    (dict(max_step=-1), "takeover.max_step for needle_reach must be a non-negative integer, got -1"),
+])
+def test_invalid_takeover_fails_before_any_work(tmp_path, tiny_checkpoint, takeover, match):
+    with pytest.raises((ValueError, FileNotFoundError), match=match):
+        run(small_cfg(tmp_path, takeover={"checkpoint": tiny_checkpoint, **takeover}))
+    with pytest.raises(ValueError, match="choose one way"):
+        run(small_cfg(tmp_path, takeover={"checkpoint": tiny_checkpoint}, perturb=dict(rate=0.1)))
+    assert not (tmp_path / "needle_reach").exists()
+
+
 @pytest.mark.parametrize("overrides, match", [
     (dict(perturb=dict(rate=1.5)), "perturb.rate"),
     (dict(perturb=dict(rate=0.1, scale=-1.0)), "perturb.scale"),

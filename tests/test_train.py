@@ -82,6 +82,27 @@ def test_delta_policy_trains_on_relative_targets(data_dir, tmp_path):
     assert load_policy(tmp_path / "policy.pt").config.delta_state_dims == (12, 13, 14, 18, 19, 20)
 
 
+def test_init_from_fine_tunes_a_trained_policy(data_dir, tmp_path):
+    from tdhd_rl.modules import compute_stats, make_policy, save_policy
+
+    stats = compute_stats(torch.randn(200, 14, generator=torch.Generator().manual_seed(0)) * 2.0 + 0.5)
+    start = make_policy(TINY, seed=7, action_stats=stats)
+    ckpt = save_policy(start, tmp_path / "start.pt")
+    trainer = Trainer(cfg(data_dir, tmp_path / "ft", init_from=str(ckpt), steps=2))
+    # its weights and statistics, not fresh ones from the data
+    for (name, a), (_, b) in zip(start.state_dict().items(), trainer.policy.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=name)
+    torch.testing.assert_close(trainer.policy.action_normalizer.mean, stats["mean"])
+    trainer.run()
+    tuned = load_policy(tmp_path / "ft" / "policy.pt")
+    assert any(not torch.equal(a, b) for a, b in zip(tuned.parameters(), start.parameters()))  # it trained
+    torch.testing.assert_close(tuned.action_normalizer.mean, stats["mean"])  # on the same statistics
+    with pytest.raises(ValueError, match=r"another policy config.*'horizon': \(16, 8\)"):
+        Trainer(cfg(data_dir, tmp_path / "bad", init_from=str(ckpt), policy={**TINY, "horizon": 16}))
+    with pytest.raises(FileNotFoundError, match="init_from=missing.pt does not exist"):
+        Trainer(cfg(data_dir, tmp_path / "bad", init_from="missing.pt"))
+
+
 def test_resume_continues_the_same_run(data_dir, tmp_path):
     straight = Trainer(cfg(data_dir, tmp_path / "a"))
     straight.run()

@@ -6,13 +6,17 @@
 """
 from __future__ import annotations
 
-from tdhd_rl.envs.experts import EXPERT_ACTION, PerturbedExpert, expert_action, make_expert
+from tdhd_rl.envs.experts import EXPERT_ACTION, EXPERT_DRIVING, PerturbedExpert, PolicyTakeover, expert_action, make_expert
 from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT, Disturbances, Randomization, SurgicalEnv
 from tdhd_rl.envs.tasks import TASKS
 
 __all__ = [
     "ACTION_LAYOUT",
     "Disturbances",
+    "EXPERT_ACTION",
+    "EXPERT_DRIVING",
+    "PerturbedExpert",
+    "PolicyTakeover",
     "Randomization",
     "STATE_LAYOUT",
     "SurgicalEnv",

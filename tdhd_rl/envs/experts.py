@@ -19,7 +19,7 @@ from tdhd_rl import keys
 from tdhd_rl.envs.geometry import quat_rotate, tool_rotvec
 from tdhd_rl.envs.scene import tool_orientation
 
-__all__ = ["EXPERT_ACTION", "JAW_CLOSED", "JAW_OPEN", "STYLE", "PerturbedExpert", "expert_action", "make_expert"]
+__all__ = ["EXPERT_ACTION", "JAW_CLOSED", "JAW_OPEN", "STYLE", "PerturbedExpert", "PolicyTakeover", "expert_action", "make_expert"]
 
 JAW_OPEN = 0.55
 JAW_CLOSED = 0.0
@@ -250,6 +250,8 @@ def make_expert(env) -> ScriptedExpert:
 
 #: where :class:`PerturbedExpert` keeps the expert's own (unperturbed) action: the label
 EXPERT_ACTION = ("expert", "action")
+#: written by :class:`PolicyTakeover`: whether the expert (not the learned policy) chose the action
+EXPERT_DRIVING = ("expert", "driving")
 
 
 class PerturbedExpert(TensorDictModuleBase):
@@ -299,4 +301,57 @@ class PerturbedExpert(TensorDictModuleBase):
                     self.count += 1
         tensordict.set(EXPERT_ACTION, label)
         tensordict.set(keys.ACTION, flat.reshape(label.shape))
+        return tensordict
+
+
+class PolicyTakeover(TensorDictModuleBase):
+    """Demonstrations that start where a learned policy goes (DAgger-style expert takeover).
+
+    For its first ``takeover_step`` steps a learned chunk policy drives the env, executing the
+    first ``execute`` actions of each chunk it predicts, as a fixed horizon would; from then on
+    the scripted expert does, and it recovers from wherever the policy left the instruments
+    (it is stateless). Keeping the rollout from ``takeover_step`` on gives a demonstration whose
+    first state is one the policy reaches by itself (down beside the needle, a jaw closed on
+    nothing...) and whose actions are the expert's: the states clean demonstrations never show,
+    with the actions that get out of them (Ross et al. 2011 relabel such states; the expert
+    here can also act from them, so the labels are whole expert chunks).
+
+    Args:
+        expert: the :class:`ScriptedExpert` of the env.
+        chunk_policy: a callable from the env's tensordict to one with ``keys.CHUNK``
+            ``[H, 14]`` in the env's units (absolute TCP targets), e.g.
+            ``lambda td: policy.unnormalizer()(policy(td))``.
+        takeover_step: steps the learned policy drives before the expert takes over (>= 0).
+        execute: actions executed per predicted chunk (>= 1).
+
+    Each step it writes ``("expert", "driving")``: whether the expert produced that action.
+    Use one instance per episode (it counts steps from its construction).
+    """
+
+    def __init__(self, expert: ScriptedExpert, chunk_policy, *, takeover_step: int, execute: int):
+        super().__init__()
+        for name, value, low in (("takeover_step", takeover_step, 0), ("execute", execute, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
+        self.expert, self.chunk_policy = expert, chunk_policy
+        self.takeover_step, self.execute = takeover_step, execute
+        self.steps = 0
+        self._queue: list[torch.Tensor] = []
+        self.in_keys = list(expert.in_keys)
+        self.out_keys = [keys.ACTION, EXPERT_DRIVING]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims:
+            raise ValueError(f"PolicyTakeover runs one unbatched env; got batch size {tuple(tensordict.batch_size)}.")
+        driving = self.steps >= self.takeover_step
+        self.steps += 1
+        if driving:
+            tensordict = self.expert(tensordict)
+        else:
+            if not self._queue:
+                with torch.no_grad():
+                    chunk = self.chunk_policy(tensordict.clone()).get(keys.CHUNK)
+                self._queue = list(chunk[: self.execute])
+            tensordict.set(keys.ACTION, self._queue.pop(0).to(torch.float32))
+        tensordict.set(EXPERT_DRIVING, torch.tensor(driving))
         return tensordict
