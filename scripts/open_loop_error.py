@@ -6,7 +6,9 @@ action k steps later, in mm. Printed per chunk step k (median over frames of the
 error) and per phase of the episode (first / middle / last third): the sample mean's distance
 to the expert ("bias") and the samples' spread around their mean. A policy that is precise
 open-loop has a small bias at k = 0, where the expert's action is within ~2 mm of the measured
-TCP. (docs/results.md uses it to find the masked-padding error.)
+TCP. Also per phase: how far (in xy) the point where the chunk ends the reach is from where
+the expert's ends, on the frames whose chunk covers the episode's last step: the error of the
+target the policy located. (docs/results.md uses it to find the masked-padding error.)
 
     python scripts/open_loop_error.py --checkpoint checkpoints/pi0_needle.pt --data-dir data/needle \\
         --task needle_reach --split test --episodes 16
@@ -63,6 +65,9 @@ def main(argv=None) -> dict:
         raise FileNotFoundError(f"no {args.split} episodes of {args.task} under {args.data_dir}")
     per_k = {k: [] for k in STEPS}
     phases = {name: {"bias": [], "spread": []} for name in ("start", "middle", "end")}
+    # where the chunk says the reach ends against where the expert's ends (frames whose chunk
+    # covers the episode's last action): the target the policy located, in xy
+    endpoint = {name: [] for name in ("start", "middle", "end")}
     for path in files:
         episode = read_episode(path)
         actions = episode[keys.ACTION][:, :3].numpy()
@@ -76,16 +81,22 @@ def main(argv=None) -> dict:
             phase = ("start", "middle", "end")[min(2, 3 * t // n)]
             phases[phase]["bias"].append(float(np.linalg.norm(mean - actions[t]) * 1000))
             phases[phase]["spread"].append(float(np.linalg.norm(left[:, 0] - mean, axis=-1).mean() * 1000))
+            if n - 1 - t < left.shape[1]:
+                end = left[:, n - 1 - t, :2].mean(0)
+                endpoint[phase].append(float(np.linalg.norm(end - actions[n - 1, :2]) * 1000))
     summary = {
         "checkpoint": args.checkpoint, "task": args.task, "split": args.split, "episodes": len(files),
         "per_k_median_mm": {k: float(np.median(v)) for k, v in per_k.items() if v},
         "k0_by_phase_median_mm": {name: {m: float(np.median(v)) for m, v in d.items() if v} for name, d in phases.items()},
+        "endpoint_xy_median_mm": {name: float(np.median(v)) for name, v in endpoint.items() if v},
     }
     print(f"{args.checkpoint} on {len(files)} {args.split} episodes of {args.task} (left TCP target, mm):")
     for k, v in summary["per_k_median_mm"].items():
         print(f"  chunk step k={k:2d}: median error {v:5.2f}")
     for name, d in summary["k0_by_phase_median_mm"].items():
         print(f"  k=0, {name:6s} of the episode: bias {d.get('bias', float('nan')):5.2f}  spread {d.get('spread', float('nan')):5.2f}")
+    for name, v in summary["endpoint_xy_median_mm"].items():
+        print(f"  end point of the chunk vs the expert's, {name:6s} of the episode: {v:5.2f} in xy")
     if args.json:
         write_text_atomic(args.json, json.dumps(summary, indent=1))
     return summary

@@ -62,8 +62,10 @@ def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys):
     ckpt = save_policy(make_policy(tiny, seed=0), tmp_path / "p.pt")
     script = load_script("open_loop_error")
     summary = script.main(["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train",
-                           "--episodes", "1", "--every", "10", "--samples", "1", "--threads", "1"])
-    assert "chunk step k= 0" in capsys.readouterr().out
+                           "--episodes", "1", "--every", "3", "--samples", "1", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert "chunk step k= 0" in out and "end point of the chunk" in out
+    assert summary["endpoint_xy_median_mm"]["end"] > 0  # the last frames' chunks cover the last step
     assert summary["episodes"] == 1 and summary["per_k_median_mm"][0] > 0
     # one sample per frame has no spread around its own mean
     assert all(d["spread"] == 0.0 for d in summary["k0_by_phase_median_mm"].values())
