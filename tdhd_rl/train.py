@@ -46,7 +46,7 @@ def validate(cfg: dict) -> None:
     if not cfg["lr"] > 0:
         raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
     if cfg.get("init_from") and cfg.get("resume") and (Path(cfg["out_dir"]) / CHECKPOINT).exists():
-        log.info("init_from is ignored: resuming the run in %s", cfg["out_dir"])
+        log.info("resuming the run in %s: its checkpoint replaces init_from's weights", cfg["out_dir"])
     if cfg.get("padding", "mask") not in PADDING_MODES:
         raise ValueError(f"padding must be one of {PADDING_MODES}, got {cfg.get('padding')!r}.")
     logger = cfg.get("logger", "csv")
