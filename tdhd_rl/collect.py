@@ -22,7 +22,8 @@ from tqdm import tqdm
 from tdhd_rl import keys
 
 log = logging.getLogger(__name__)
-_ENVS: dict = {}
+_ENVS: dict = {}  #: per worker process: task -> env
+_POLICIES: dict = {}  #: per worker process: takeover checkpoint -> chunk callable
 
 
 def episode_path(out_dir: Path, task: str, index: int) -> Path:
@@ -52,7 +53,7 @@ def collect_one(job: tuple) -> dict:
         policy, start, extra = expert, 0, {}
         if chunk_policy is not None:
             # the learned policy drives for a random number of steps, then the expert takes over
-            start = int(np.random.default_rng(seed).integers(0, takeover_limit(takeover, task) + 1))
+            start = int(np.random.default_rng(seed).integers(0, takeover["max_step"][task] + 1))
             policy = PolicyTakeover(expert, chunk_policy, takeover_step=start, execute=int(takeover["execute"]))
             extra = dict(takeover_checkpoint=str(takeover["checkpoint"]), takeover_step=start,
                          takeover_execute=int(takeover["execute"]))
@@ -77,24 +78,17 @@ def collect_one(job: tuple) -> dict:
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
 
 
-def takeover_limit(takeover: dict, task: str) -> int:
-    """The largest takeover step for ``task``: ``takeover.max_step``, an integer or a mapping
-    from task to integer."""
-    limit = takeover["max_step"]
-    return int(limit[task]) if isinstance(limit, dict) else int(limit)
-
-
 def _takeover_policy(takeover: dict):
     """The learned policy of ``takeover.checkpoint`` as a chunk callable (one per worker)."""
     from tdhd_rl.modules import load_policy
 
-    key = ("takeover", str(takeover["checkpoint"]))
-    if key not in _ENVS:
-        policy = load_policy(takeover["checkpoint"]).eval()
+    key = str(takeover["checkpoint"])
+    if key not in _POLICIES:
+        policy = load_policy(key).eval()
         policy.sampler.num_samples = 1
         unnormalize = policy.unnormalizer()  # absolute TCP targets in the env's units
-        _ENVS[key] = lambda td: unnormalize(policy(td))
-    return _ENVS[key]
+        _POLICIES[key] = lambda td: unnormalize(policy(td))
+    return _POLICIES[key]
 
 
 def plan(cfg) -> list[tuple]:
@@ -153,6 +147,7 @@ def validate(cfg) -> None:
         if isinstance(execute, bool) or not isinstance(execute, int) or execute < 1:
             raise ValueError(f"takeover.execute must be a positive integer, got {execute!r}.")
         limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
+        takeover["max_step"] = limits  # per task from here on
         for task in cfg["tasks"]:
             if task not in limits:
                 raise ValueError(f"takeover.max_step has no entry for task {task!r} (it has {sorted(limits)}).")
