@@ -2,6 +2,7 @@
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -83,3 +84,20 @@ def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
     # an untrained policy does not reach; the closest approach is a real distance, split into xy and z
     assert not row["reached"] and row["steps"] == 150
     assert row["closest_mm"] == pytest.approx((row["xy_mm"] ** 2 + row["z_mm"] ** 2) ** 0.5, rel=1e-6)
+
+
+def test_localization_error_degrades_the_expert_reach(tmp_path, capsys):
+    script = load_script("localization_error")
+    plot = tmp_path / "reach.png"
+    summary = script.main(["--sigmas-mm", "0", "30", "--episodes", "1", "--modes", "persistent", "--plot", str(plot),
+                           "--json", str(tmp_path / "reach.json"), "--band-mm", "3", "6"])
+    exact, off = summary["results"]["persistent"]
+    # the expert that knows where the needle is reaches it; one 30 mm off (per axis) never does
+    assert exact["reached"] == 1 and exact["mean_steps"] < 150
+    assert off["reached"] == 0 and off["mean_steps"] == 150
+    assert off["median_error_mm"] == pytest.approx(30 * (2 * np.log(2)) ** 0.5)
+    assert "median error" in capsys.readouterr().out
+    with Image.open(plot) as im:
+        assert im.size[0] > 100
+    with pytest.raises(SystemExit):
+        script.main(["--sigmas-mm", "-1"])
