@@ -10,7 +10,7 @@ interval and the median radial error ``sigma * sqrt(2 ln 2)``, the number to com
 end-point error that ``scripts/open_loop_error.py`` measures for a policy, and plots the curve.
 
     python scripts/localization_error.py --sigmas-mm 0 1 2 3 4 5 --episodes 50 --s 10 \
-        --plot docs/results/reach_vs_localization_error.png --band-mm 3.9 6.0
+        --plot docs/results/reach_vs_localization_error.png --band-mm 3.6 6.0
 """
 from __future__ import annotations
 
