@@ -4,8 +4,8 @@ The scripted expert of ``needle_reach`` knows where the needle is (privileged st
 is given a wrong belief: its grasp point is displaced in xy by ``delta ~ N(0, sigma^2 I_2)``,
 drawn anew every ``--s`` steps (``replan``: a policy that re-locates the needle from its images
 at each replan, with independent errors) or once per episode (``persistent``: a fixed bias). Every
-other part of the episode is the real one (physics, success check, time limit); the cameras are
-not rendered (nothing looks at them). It prints, per sigma, the reach rate with its Wilson 95%
+other part of the episode is the real one (physics, success check, time limit); the cameras
+render only at reset and at the episode's end (nothing looks at them). It prints, per sigma, the reach rate with its Wilson 95%
 interval and the median radial error ``sigma * sqrt(2 ln 2)``, the number to compare with the
 end-point error that ``scripts/open_loop_error.py`` measures for a policy, and plots the curve.
 
@@ -23,7 +23,7 @@ import torch
 
 from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
-from tdhd_rl.envs import TASKS, make_env
+from tdhd_rl.envs import make_env
 from tdhd_rl.envs.experts import suite_expert_action
 from tdhd_rl.metrics import wilson_interval
 
@@ -37,10 +37,9 @@ def episode(seed: int, sigma: float, s: int, persistent: bool) -> dict:
     env = make_env("needle_reach", seed=seed, privileged=True)
     rng = np.random.default_rng(seed + 7_000_003)
     td = env.reset()
-    max_steps = TASKS["needle_reach"].max_steps
     offset = np.zeros(2)
-    steps, reached = 0, False
-    while steps < max_steps and not reached:
+    steps = 0
+    while not td[keys.DONE]:  # the env ends it: reached (terminated) or out of time (truncated)
         if steps % s == 0 and (not persistent or steps == 0):
             offset = rng.normal(0.0, sigma, 2)
         priv = {k: v.numpy().copy() for k, v in td.get(keys.PRIVILEGED).items()}
@@ -49,12 +48,12 @@ def episode(seed: int, sigma: float, s: int, persistent: bool) -> dict:
         td.set(keys.ACTION, action).set(keys.RENDER, torch.tensor(False))
         td = env.step(td)["next"]
         steps += 1
-        reached = bool(td[keys.SUCCESS, "reach"])
+    reached = bool(td[keys.SUCCESS, "reach"])
     env.close()
     return {"seed": seed, "reached": reached, "steps": steps}
 
 
-def plot(results: dict[str, list[dict]], path: str, s: int, band: list[float] | None = None) -> None:
+def plot(results: dict[str, list[dict]], path: str, s: int, episodes: int, band: list[float] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,7 +73,7 @@ def plot(results: dict[str, list[dict]], path: str, s: int, band: list[float] | 
     ax.set_xlabel("median xy error of the believed needle position [mm]")
     ax.set_ylabel("reach success [%]")
     ax.set_ylim(0, 105)
-    ax.set_title(f"scripted expert on needle_reach, {rows[0]['episodes']} episodes per point", fontsize=10)
+    ax.set_title(f"scripted expert on needle_reach, {episodes} episodes per point", fontsize=10)
     ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     with atomic_path(path) as tmp:
@@ -124,7 +123,7 @@ def main(argv=None) -> dict:
     if args.json:
         write_text_atomic(args.json, json.dumps(summary, indent=1))
     if args.plot:
-        plot(results, args.plot, args.s, args.band_mm)
+        plot(results, args.plot, args.s, args.episodes, args.band_mm)
         print(f"plot: {args.plot}")
     return summary
 
