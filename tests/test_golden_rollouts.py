@@ -1,0 +1,42 @@
+"""What users run does not change under a refactoring: the scripted expert's rollout of every
+task (fixed seeds, with and without the evaluation disturbances) is bit-identical to the one
+recorded in ``tests/golden/expert_rollouts.npz`` (see :mod:`tdhd_rl.testing.golden` for what
+is recorded, why it runs in its own process, and how a change meant to alter the simulation
+re-records it)."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tdhd_rl.testing.golden import CASES, compare, expert_trajectory
+
+GOLDEN = Path(__file__).parent / "golden" / "expert_rollouts.npz"
+#: one rollout per suite, plus a subtask whose reset runs two setup stages: the default suite
+FAST = ("needle", "tissue", "needle_regrasp")
+
+
+def _check(names):
+    proc = subprocess.run([sys.executable, "-m", "tdhd_rl.testing.golden", "check", str(GOLDEN), "--cases", *names],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"{len(names)} case(s): bit-identical" in proc.stdout
+
+
+def test_expert_rollouts_are_bit_identical():
+    _check(FAST)
+
+
+@pytest.mark.slow
+def test_expert_rollouts_are_bit_identical_all_tasks():
+    _check([c[0] for c in CASES if c[0] not in FAST])
+
+
+def test_compare_names_what_differs():
+    """The comparison catches a different rollout (another seed) and says where."""
+    seed0 = expert_trajectory("needle_reach", None, 0)
+    assert compare(seed0, dict(seed0), "needle_reach") == []
+    problems = compare(expert_trajectory("needle_reach", None, 1), seed0, "needle_reach")
+    assert any("needle_reach/action" in p for p in problems)
+    assert any("frames_sha256" in p for p in problems)
+    assert compare({}, seed0, "x")[0] == "x/action: only in the recording"
