@@ -76,8 +76,37 @@ def test_observation_layout():
     assert depth.shape == (1, 32, 48) and 0.05 < depth.min() < depth.max() < 2.0  # metres
     torch.testing.assert_close(td[keys.STATE], torch.cat([td[k] for k, _ in STATE_LAYOUT], -1))
     assert td[keys.INSTRUCTION] == "move the left instrument to the needle midpoint"
-    assert torch.equal(td[keys.INSTRUCTION_TOKENS], torch.from_numpy(TOKENIZER.encode(td[keys.INSTRUCTION])))
     assert keys.PRIVILEGED not in td.keys()  # only when asked for
+    env.close()
+
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+#: the token ids the envs used to publish beside the instruction text
+TOKENS = (keys.OBSERVATION, "instruction_tokens")
+
+
+def policy_reads(policy, text: str) -> list[str]:
+    """The words the policy's own tokenizer reads in ``text`` (what its embedding sees)."""
+    ids = policy.tokenizer.encode(text, strict=True)
+    return [policy.tokenizer.words[i - 2] for i in ids.tolist() if i >= 2]
+
+
+@pytest.mark.parametrize("suite", ["needle", "tissue"])
+def test_no_second_tokenization_beside_the_instruction(suite):
+    """The envs published word ids from a global vocabulary the shipped checkpoints do not share
+    (a policy fed them read other words); the policy tokenizes the instruction text itself."""
+    from tdhd_rl.modules import load_policy
+
+    policy = load_policy(CHECKPOINTS / f"pi0_{suite}.pt")
+    env = make_env(f"{suite}_reach", seed=0)
+    td = env.reset()
+    text = td[keys.INSTRUCTION]
+    published = td.get(TOKENS, None)
+    assert published is None or torch.equal(published, torch.from_numpy(policy.tokenizer.encode(text))), (
+        f"the env's tokens {published.tolist()} are not the checkpoint's encoding of {text!r}"
+    )
+    assert TOKENS not in env.observation_spec.keys(True)
+    assert policy_reads(policy, text) == policy.tokenizer.split(text)
     env.close()
 
 

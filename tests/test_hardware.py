@@ -106,6 +106,17 @@ def test_specs_equal_the_simulated_env_without_diagnostics():
     sim.close()
 
 
+def test_no_second_tokenization_beside_the_instruction():
+    """As the simulated env: the instruction goes out as text only (the policy tokenizes it
+    with its checkpoint's vocabulary), not as word ids from a vocabulary of its own."""
+    hw = make_sim_hardware_env("needle_reach", config=NOT_TIMED)
+    td = hw.reset()
+    assert td[keys.INSTRUCTION] == "move the left instrument to the needle midpoint"
+    assert (keys.OBSERVATION, "instruction_tokens") not in td.keys(True)
+    assert (keys.OBSERVATION, "instruction_tokens") not in hw.observation_spec.keys(True)
+    hw.close()
+
+
 def test_diagnostics_are_extra_keys_only():
     hw = make_sim_hardware_env("needle")
     sim = make_env("needle")
