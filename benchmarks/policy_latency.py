@@ -19,6 +19,8 @@ import time
 import torch
 
 from tdhd_rl.envs import make_env
+from tdhd_rl.envs.tasks import instructions
+from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules import make_policy
 
 
@@ -44,8 +46,9 @@ def main(argv=None) -> dict:
     overrides = {"variant": args.variant}
     if args.num_steps:
         overrides["num_steps"] = args.num_steps
-    single = make_policy({**overrides, "num_samples": 1}, seed=0).eval()
-    pair = make_policy({**overrides, "num_samples": 2}, seed=0).eval()
+    tokenizer = InstructionTokenizer(instructions())
+    single = make_policy({**overrides, "num_samples": 1}, tokenizer=tokenizer, seed=0).eval()
+    pair = make_policy({**overrides, "num_samples": 2}, tokenizer=tokenizer, seed=0).eval()
     pair.load_state_dict(single.state_dict())
     cfg = single.config
     env = make_env("needle_reach", image_size=cfg.image_size, seed=0)

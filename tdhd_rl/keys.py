@@ -41,7 +41,6 @@ __all__ = [
     "EXTERIOR",
     "IMAGE",
     "INSTRUCTION",
-    "INSTRUCTION_TOKENS",
     "INSTRUMENT",
     "JOINT_POS",
     "LEFT_WRIST",
@@ -98,8 +97,6 @@ JOINT_POS = (OBSERVATION_KEY, "joint_pos")  #: [12] joint positions, left arm th
 TCP_POSE = (OBSERVATION_KEY, "tcp_pose")  #: [12] per arm position (3) + rotation vector (3)
 INSTRUMENT = (OBSERVATION_KEY, "instrument")  #: [4] the four instrument motor readings
 STAGE = (OBSERVATION_KEY, "stage")  #: int64 index of the current suite stage
-#: int64 [16] word ids of the instruction (tdhd_rl.envs.language.TOKENIZER; 0 pads)
-INSTRUCTION_TOKENS = (OBSERVATION_KEY, "instruction_tokens")
 PRIVILEGED = "privileged"  #: simulator-only state for experts and success checks
 
 # -- env outputs ------------------------------------------------------------------------------
@@ -109,6 +106,18 @@ TERMINATED = "terminated"
 TRUNCATED = "truncated"
 SUCCESS = "success"  #: ("success", <stage>) bool [*B, 1]: the stage's predicate this step
 SAFETY = "safety"  #: ("safety", <flag>) bool: a command was clamped by the safety layer
+
+
+# -- envs: scripted experts and the hardware env's diagnostics -------------------------------
+EXPERT = "expert"  #: root of what the demonstration experts write beside the action
+#: the expert's own (unperturbed) action, the label, where PerturbedExpert executes another
+EXPERT_ACTION = (EXPERT, "action")
+#: bool: whether the expert (not the learned policy) chose the action (PolicyTakeover)
+EXPERT_DRIVING = (EXPERT, "driving")
+#: root of the hardware env's diagnostics (applied command, clamps per stage and arm, state and
+#: frame ages, camera skew, pacing): ("hardware", <name>), with HardwareConfig.diagnostics
+HARDWARE = "hardware"
+__all__ += ["EXPERT", "EXPERT_ACTION", "EXPERT_DRIVING", "HARDWARE"]
 
 # -- chunk execution -------------------------------------------------------------------------
 #: bool [*B]: an env that declares it in its state spec (and echoes it, always True, in its

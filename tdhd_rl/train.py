@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from tdhd_rl import keys
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
-from tdhd_rl.envs.language import InstructionTokenizer
+from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.policy import PADDING_MODES
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, make_policy, save_policy
 

@@ -133,7 +133,7 @@ def test_perturbed_demonstrations_keep_the_expert_label(tmp_path):
 
 
 def test_policy_takeover_drives_then_hands_over_to_the_expert():
-    from tdhd_rl.envs import EXPERT_DRIVING, PolicyTakeover
+    from tdhd_rl.envs import PolicyTakeover
 
     env = make_env("needle_reach", privileged=True, image_size=(16, 16), seed=3)
     expert = make_expert(env)
@@ -148,7 +148,7 @@ def test_policy_takeover_drives_then_hands_over_to_the_expert():
 
     policy = PolicyTakeover(expert, chunk_policy, takeover_step=5, execute=3)
     rollout = env.rollout(12, policy, break_when_any_done=False)
-    assert rollout[EXPERT_DRIVING].tolist() == [False] * 5 + [True] * 7
+    assert rollout[keys.EXPERT_DRIVING].tolist() == [False] * 5 + [True] * 7
     assert len(calls) == 2  # a chunk at step 0 and one at step 3
     x = rollout[keys.ACTION][:5, 0]
     torch.testing.assert_close(x[1:3] - x[0], torch.tensor([0.001, 0.002]))  # chunk steps 0, 1, 2 ...
@@ -162,12 +162,15 @@ def test_policy_takeover_drives_then_hands_over_to_the_expert():
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
     from tdhd_rl.modules import make_policy, save_policy
 
     tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
                 horizon=8, num_steps=2, tokens_per_view=4, delta_action_dims=[0, 1, 2, 7, 8, 9],
                 delta_state_dims=[12, 13, 14, 18, 19, 20])
-    return str(save_policy(make_policy(tiny, seed=0), tmp_path_factory.mktemp("ckpt") / "policy.pt"))
+    policy = make_policy(tiny, tokenizer=InstructionTokenizer(instructions()), seed=0)
+    return str(save_policy(policy, tmp_path_factory.mktemp("ckpt") / "policy.pt"))
 
 
 def test_takeover_demonstrations_keep_only_the_experts_part(tmp_path, tiny_checkpoint):

@@ -6,10 +6,10 @@ from torchrl.envs import Compose, TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl.envs import make_env
-from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT
+from tdhd_rl.envs import ACTION_LAYOUT, STATE_LAYOUT
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
 from tdhd_rl.transforms import ChunkExecutor, FixedHorizon, UnnormalizeChunk
-from tests.test_policy import TINY, observations
+from tests.test_policy import TINY, TOKENIZER, observations
 
 POS_ACTION = (0, 1, 2, 7, 8, 9)
 POS_STATE = (12, 13, 14, 18, 19, 20)
@@ -72,8 +72,8 @@ def test_the_loss_target_is_relative_to_the_state():
     obs = observations(4)
     d = torch.randn(4, 8, 14) * 0.1
     offset = ActionFrame(POS_ACTION, POS_STATE).to_absolute(torch.zeros(4, 8, 14), obs[keys.STATE])
-    absolute = make_policy({**TINY, "variant": "pi0"}, seed=0)
-    delta = make_policy({**TINY, "variant": "pi0", **DELTA}, seed=0)
+    absolute = make_policy({**TINY, "variant": "pi0"}, tokenizer=TOKENIZER, seed=0)
+    delta = make_policy({**TINY, "variant": "pi0", **DELTA}, tokenizer=TOKENIZER, seed=0)
     delta.load_state_dict(absolute.state_dict())
     a = obs.clone()
     a[keys.CHUNK] = d
@@ -85,7 +85,7 @@ def test_the_loss_target_is_relative_to_the_state():
 
 
 def test_unnormalizer_adds_the_state_back_and_needs_it():
-    policy = make_policy({**TINY, "normalization": "zscore", **DELTA}, seed=0)
+    policy = make_policy({**TINY, "normalization": "zscore", **DELTA}, tokenizer=TOKENIZER, seed=0)
     full = TensorDictSequential(policy, FixedHorizon(s=4), policy.unnormalizer())
     obs = observations()
     out = full(obs.clone())
@@ -99,7 +99,7 @@ def test_unnormalizer_adds_the_state_back_and_needs_it():
 
 
 def test_checkpoint_keeps_the_frame(tmp_path):
-    policy = make_policy({**TINY, **DELTA}, seed=0)
+    policy = make_policy({**TINY, **DELTA}, tokenizer=TOKENIZER, seed=0)
     restored = load_policy(save_policy(policy, tmp_path / "p.pt"))
     assert restored.config.delta_action_dims == POS_ACTION
     assert torch.equal(restored.action_frame.state_dims, torch.tensor(POS_STATE))
@@ -109,7 +109,7 @@ def test_a_delta_policy_drives_the_env_with_absolute_targets():
     # an untrained delta policy whose relative output is ~0 commands the current TCP position
     policy = make_policy({"horizon": 10, "num_steps": 2, "variant": "pi0", "normalization": "zscore", **DELTA},
                          action_stats={"mean": torch.zeros(14), "std": torch.full((14,), 1e-9),
-                                       "q01": torch.zeros(14), "q99": torch.ones(14)}, seed=0)
+                                       "q01": torch.zeros(14), "q99": torch.ones(14)}, tokenizer=TOKENIZER, seed=0)
     env = TransformedEnv(make_env("needle_reach", seed=0, privileged=True),
                          Compose(ChunkExecutor(horizon=10), policy.unnormalizer(), FixedHorizon(s=3)))
     td = env.reset()

@@ -13,7 +13,6 @@ from torchrl.envs.utils import check_env_specs
 
 from tdhd_rl import keys
 from tdhd_rl.envs import STATE_LAYOUT, TASKS, make_env, make_expert
-from tdhd_rl.envs.language import TOKENIZER
 from tdhd_rl.envs.tasks.needle import stage_success
 from tdhd_rl.transforms import ChunkExecutor
 

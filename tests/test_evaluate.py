@@ -38,10 +38,13 @@ def test_hierarchical_rates_follow_the_paper():
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
     from tdhd_rl.modules import make_policy, save_policy
 
     policy = make_policy(dict(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], width=32, expert_width=32,
-                              depth=2, heads=2, head_dim=16, horizon=12, num_steps=2, tokens_per_view=4), seed=0)
+                              depth=2, heads=2, head_dim=16, horizon=12, num_steps=2, tokens_per_view=4),
+                         tokenizer=InstructionTokenizer(instructions()), seed=0)
     return save_policy(policy, tmp_path_factory.mktemp("ckpt") / "policy.pt")
 
 

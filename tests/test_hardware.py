@@ -34,7 +34,8 @@ from tdhd_rl.envs.hardware import (
     make_sim_hardware_env,
 )
 from tdhd_rl.envs.hardware.kinematics import ArmKinematics
-from tdhd_rl.envs.scene import JAW_LIMIT, SceneConfig, SurgicalScene
+from tdhd_rl.envs.needle_scene import NeedleScene
+from tdhd_rl.envs.platform import JAW_LIMIT
 
 
 class Clock:
@@ -64,7 +65,7 @@ def home(kin):
 
 def make_env_with_clock(task="needle_reach", **config):
     clock = Clock()
-    sim = SimArms(SurgicalScene(SceneConfig()), clock=clock)
+    sim = SimArms(NeedleScene(), clock=clock)
     env = HardwareDualArmEnv(SimDriver(sim), make_sim_cameras(sim), config={"task": task, "pace": False, **config},
                              clock=clock, sleep=clock.advance, watchdog_thread=False)
     return env, clock, sim
@@ -133,7 +134,7 @@ def test_fk_matches_pybullet(kin):
     from tdhd_rl.envs.geometry import quat_to_matrix
 
     rng = np.random.default_rng(0)
-    scene = SurgicalScene(SceneConfig())
+    scene = NeedleScene()
     for side in ("left", "right"):
         arm = scene.arms[side]
         for _ in range(5):
@@ -399,7 +400,7 @@ def cameras_with(exterior_mode: str, clock, lag=0.0):
 
 def test_frozen_camera_ends_the_episode():
     clock = Clock()
-    sim = SimArms(SurgicalScene(SceneConfig()), clock=clock)
+    sim = SimArms(NeedleScene(), clock=clock)
     env = HardwareDualArmEnv(SimDriver(sim), cameras_with("frozen", clock), config={"task": "needle_reach", "pace": False},
                              clock=clock, sleep=clock.advance, watchdog_thread=False)
     td = env.reset()
@@ -411,7 +412,7 @@ def test_frozen_camera_ends_the_episode():
 
 def test_lagging_camera_within_age_and_skew_recorded():
     clock = Clock()
-    sim = SimArms(SurgicalScene(SceneConfig()), clock=clock)
+    sim = SimArms(NeedleScene(), clock=clock)
     env = HardwareDualArmEnv(SimDriver(sim), cameras_with("lagging", clock, lag=0.05), config={"task": "needle_reach", "pace": False},
                              clock=clock, sleep=clock.advance, watchdog_thread=False)
     td = env.reset()
@@ -423,7 +424,7 @@ def test_lagging_camera_within_age_and_skew_recorded():
 
 def test_camera_checks():
     clock = Clock()
-    sim = SimArms(SurgicalScene(SceneConfig()), clock=clock)
+    sim = SimArms(NeedleScene(), clock=clock)
     with pytest.raises(ValueError, match="missing"):
         HardwareDualArmEnv(SimDriver(sim), {keys.EXTERIOR: FakeCamera(depth=True)}, watchdog_thread=False)
     bad = cameras_with("live", clock)

@@ -11,7 +11,8 @@ from torchrl.envs import Compose, TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl.envs import make_env
-from tdhd_rl.envs.language import TOKENIZER
+from tdhd_rl.envs.tasks import instructions
+from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
 from tdhd_rl.transforms import ChunkExecutor, TDHDTransform
 
@@ -20,6 +21,8 @@ TINY = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=3
             head_dim=16, horizon=8, num_steps=4)
 STEPS = 250
 INSTRUCTION = "move the left instrument to the needle midpoint"
+#: the tokenizer of the task suites' instructions (a policy takes its tokenizer: make_policy)
+TOKENIZER = InstructionTokenizer(instructions())
 
 
 def observations(batch=3, size=(16, 16), seed=0):
@@ -36,7 +39,7 @@ def observations(batch=3, size=(16, 16), seed=0):
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 @pytest.mark.parametrize("num_samples", [1, 2, 3])
 def test_shapes_and_dtypes(variant, num_samples):
-    policy = make_policy({**TINY, "variant": variant, "num_samples": num_samples}, seed=0)
+    policy = make_policy({**TINY, "variant": variant, "num_samples": num_samples}, tokenizer=TOKENIZER, seed=0)
     out = policy(observations())
     assert out[keys.SAMPLES].shape == (3, num_samples, 8, 14) and out[keys.SAMPLES].dtype == torch.float32
     assert out[keys.NOISE].shape == (3, num_samples, 8, 14)
@@ -45,33 +48,33 @@ def test_shapes_and_dtypes(variant, num_samples):
 
 
 def test_unbatched_observation():
-    policy = make_policy(TINY, seed=0)
+    policy = make_policy(TINY, tokenizer=TOKENIZER, seed=0)
     out = policy(observations(1)[0])
     assert out[keys.SAMPLES].shape == (2, 8, 14)
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 def test_deterministic_given_the_noise(variant):
-    policy = make_policy({**TINY, "variant": variant}, seed=0)
+    policy = make_policy({**TINY, "variant": variant}, tokenizer=TOKENIZER, seed=0)
     obs = observations()
     first = policy(obs.clone())
     again = obs.clone()
     again[keys.NOISE_IN] = first[keys.NOISE]
     assert torch.equal(policy(again)[keys.SAMPLES], first[keys.SAMPLES])  # bit for bit
     # two policies from the same seed draw the same noises
-    assert torch.equal(make_policy({**TINY, "variant": variant}, seed=0)(obs.clone())[keys.SAMPLES], first[keys.SAMPLES])
+    assert torch.equal(make_policy({**TINY, "variant": variant}, tokenizer=TOKENIZER, seed=0)(obs.clone())[keys.SAMPLES], first[keys.SAMPLES])
 
 
 @pytest.mark.parametrize("num_samples", [1, 2, 4])
 def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
-    policy = make_policy({**TINY, "num_samples": num_samples}, seed=0)
+    policy = make_policy({**TINY, "num_samples": num_samples}, tokenizer=TOKENIZER, seed=0)
     for i in range(3):
         policy(observations())
         assert policy.encoder.calls == i + 1
 
 
 def test_trajectories_differ_only_through_their_noise():
-    policy = make_policy({**TINY, "num_samples": 3}, seed=0)
+    policy = make_policy({**TINY, "num_samples": 3}, tokenizer=TOKENIZER, seed=0)
     obs = observations()
     z = torch.randn(3, 1, 8, 14).expand(3, 3, 8, 14).clone()
     same = obs.clone()
@@ -84,7 +87,7 @@ def test_trajectories_differ_only_through_their_noise():
     noise = out[keys.NOISE]
     assert (noise[:, 1:] - noise[:, :1]).std().item() == pytest.approx(0.1, rel=0.2)
     # one batched pass equals K separate passes with the same noises
-    single = make_policy({**TINY, "num_samples": 1}, seed=0)
+    single = make_policy({**TINY, "num_samples": 1}, tokenizer=TOKENIZER, seed=0)
     single.load_state_dict(policy.state_dict())
     for k in range(3):
         alone = obs.clone()
@@ -94,7 +97,7 @@ def test_trajectories_differ_only_through_their_noise():
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 def test_gradients_reach_every_parameter(variant):
-    policy = make_policy({**TINY, "variant": variant}, seed=0)
+    policy = make_policy({**TINY, "variant": variant}, tokenizer=TOKENIZER, seed=0)
     batch = observations(4)
     batch[keys.CHUNK] = torch.randn(4, 8, 14)
     FlowMatchingLoss(policy)(batch)["loss"].backward()
@@ -113,7 +116,7 @@ def padded_batch():
 
 
 def test_padding_is_masked():
-    policy = make_policy(TINY, seed=0)
+    policy = make_policy(TINY, tokenizer=TOKENIZER, seed=0)
     batch = padded_batch()
     loss = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
     a = loss(batch)["loss"]
@@ -123,7 +126,7 @@ def test_padding_is_masked():
 
 
 def test_hold_padding_trains_the_held_last_action():
-    policy = make_policy(TINY, seed=0)
+    policy = make_policy(TINY, tokenizer=TOKENIZER, seed=0)
     batch = padded_batch()
     hold = FlowMatchingLoss(policy, padding="hold", generator=torch.Generator().manual_seed(0))(batch)["loss"]
     # the same as an unpadded chunk that holds its last valid action past the end
@@ -149,7 +152,7 @@ def test_overfits_a_tiny_dataset(variant):
     actions = torch.tanh(data[keys.STATE] @ w).unsqueeze(1) * (1 + ramp)
     data[keys.CHUNK] = actions
     stats = compute_stats(actions)
-    policy = make_policy({**TINY, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), seed=0)
+    policy = make_policy({**TINY, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), tokenizer=TOKENIZER, seed=0)
     loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
     losses = []
@@ -166,7 +169,7 @@ def test_overfits_a_tiny_dataset(variant):
 
 def test_checkpoint_round_trip(tmp_path):
     policy = make_policy({**TINY, "variant": "pi0", "normalization": "zscore"},
-                         action_stats=compute_stats(torch.randn(100, 14) * 3 + 1), seed=0)
+                         action_stats=compute_stats(torch.randn(100, 14) * 3 + 1), tokenizer=TOKENIZER, seed=0)
     path = save_policy(policy, tmp_path / "ckpt" / "policy.pt")
     restored = load_policy(path)
     assert restored.config == policy.config
@@ -182,7 +185,7 @@ def test_checkpoint_round_trip(tmp_path):
 
 class TestBadInputs:
     def setup_method(self):
-        self.policy = make_policy(TINY, seed=0)
+        self.policy = make_policy(TINY, tokenizer=TOKENIZER, seed=0)
 
     def test_missing_camera(self):
         obs = observations()
@@ -222,8 +225,8 @@ def test_spatial_softmax_finds_the_peak():
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 def test_keypoint_tokens(variant, tmp_path):
-    policy = make_policy({**TINY, "variant": variant, "keypoints_per_view": 3}, seed=0)
-    plain = make_policy({**TINY, "variant": variant}, seed=0)
+    policy = make_policy({**TINY, "variant": variant, "keypoints_per_view": 3}, tokenizer=TOKENIZER, seed=0)
+    plain = make_policy({**TINY, "variant": variant}, tokenizer=TOKENIZER, seed=0)
     assert policy.encoder.num_prefix_tokens == plain.encoder.num_prefix_tokens + 3 * len(keys.CAMERAS)
     out = policy(observations())
     assert out[keys.SAMPLES].shape == (3, 2, 8, 14)
@@ -239,14 +242,14 @@ def test_keypoint_tokens(variant, tmp_path):
 def test_hydra_policy_configs(name):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose(overrides=[f"+policy={name}"])
-    policy = make_policy(dict(cfg.policy))
+    policy = make_policy(dict(cfg.policy), tokenizer=TOKENIZER)
     assert policy.config.variant == name.split("_")[0]
     assert policy.action_frame.is_absolute == (name != "pi0_delta")
 
 
 def test_collector_runs_the_policy_in_front_of_the_gate():
     base = make_env("needle_reach", seed=0)
-    policy = make_policy({"horizon": 30, "num_steps": 4}, seed=0)
+    policy = make_policy({"horizon": 30, "num_steps": 4}, tokenizer=TOKENIZER, seed=0)
     env = TransformedEnv(
         base, Compose(ChunkExecutor(horizon=30), policy.unnormalizer(), TDHDTransform(s_min=2, s_max=20))
     )
@@ -260,21 +263,30 @@ def test_collector_runs_the_policy_in_front_of_the_gate():
 
 def test_gate_after_the_policy_then_unnormalize():
     policy = make_policy({**TINY, "normalization": "zscore"}, action_stats={
-        "mean": torch.full((14,), 5.0), "std": torch.full((14,), 2.0), "q01": torch.zeros(14), "q99": torch.ones(14)}, seed=0)
+        "mean": torch.full((14,), 5.0), "std": torch.full((14,), 2.0), "q01": torch.zeros(14), "q99": torch.ones(14)},
+        tokenizer=TOKENIZER, seed=0)
     full = TensorDictSequential(policy, TDHDTransform(s_min=1, s_max=8), policy.unnormalizer())
     out = full(observations())
     torch.testing.assert_close(out[keys.CHUNK], out[keys.SAMPLES][:, 0] * (2.0 + 1e-6) + 5.0)
     assert out[keys.EXEC_LEN].shape == (3,)
 
 
-def test_tokenizer_is_the_suites():
-    assert make_policy(TINY).tokenizer.vocab == TOKENIZER.vocab
+def test_the_suites_tokenizer_keeps_its_vocabulary():
+    """The suites' instructions give the vocabulary the policy's default tokenizer had (so an
+    untrained policy built from a seed has the same weights as before)."""
+    assert make_policy(TINY, tokenizer=TOKENIZER).tokenizer.words == [
+        "and", "cut", "free", "grasp", "hand", "holding", "instrument", "it", "left", "lesion", "lift", "midpoint",
+        "move", "needle", "over", "right", "scissors", "the", "to", "up", "while", "with",
+    ]
+
+
+def test_make_policy_needs_a_tokenizer():
+    with pytest.raises(ValueError, match="tokenizer=InstructionTokenizer"):
+        make_policy(TINY, tokenizer=TOKENIZER, seed=0)
 
 
 def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
     from torch import nn
-
-    from tdhd_rl.envs.language import InstructionTokenizer
 
     class FrozenStem(nn.Module):
         """Stands for a locally stored pretrained encoder: [N, 3, H, W] uint8 -> [N, tokens, width]."""
@@ -313,7 +325,7 @@ def test_policy_crosses_into_a_spawned_process():
     # torch.multiprocessing; its noise generator must arrive with its state
     import torch.multiprocessing as mp
 
-    policy = make_policy(dict(TINY, num_samples=2), seed=3)
+    policy = make_policy(dict(TINY, num_samples=2), tokenizer=TOKENIZER, seed=3)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     child = ctx.Process(target=_draw_in_child, args=(policy.sampler, queue))

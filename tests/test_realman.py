@@ -32,7 +32,7 @@ from tdhd_rl.envs.hardware.realman import (
     jaw_to_gripper,
 )
 from tdhd_rl.envs.hardware.sim import SimArms
-from tdhd_rl.envs.scene import JAW_LIMIT
+from tdhd_rl.envs.platform import JAW_LIMIT
 
 QUANTUM = math.radians(0.001)  # the protocol's joint resolution (0.001 deg)
 JAW_QUANTUM = JAW_LIMIT / (GRIPPER_MAX - GRIPPER_MIN)

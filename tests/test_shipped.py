@@ -27,9 +27,9 @@ def test_checkpoint_is_small_and_loads(suite):
     assert policy.config.variant == "pi0" and policy.config.horizon == 50
     assert tuple(policy.config.image_size) == (64, 64)
     # its tokenizer knows its suite's instructions
-    from tdhd_rl.envs.language import INSTRUCTIONS
+    from tdhd_rl.envs.tasks import instructions
 
-    for text in INSTRUCTIONS[suite].values():
+    for text in instructions([suite]):
         policy.tokenizer.encode(text, strict=True)
 
 

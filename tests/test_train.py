@@ -83,10 +83,12 @@ def test_delta_policy_trains_on_relative_targets(data_dir, tmp_path):
 
 
 def test_init_from_fine_tunes_a_trained_policy(data_dir, tmp_path):
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
     from tdhd_rl.modules import compute_stats, make_policy, save_policy
 
     stats = compute_stats(torch.randn(200, 14, generator=torch.Generator().manual_seed(0)) * 2.0 + 0.5)
-    start = make_policy(TINY, seed=7, action_stats=stats)
+    start = make_policy(TINY, seed=7, action_stats=stats, tokenizer=InstructionTokenizer(instructions()))
     ckpt = save_policy(start, tmp_path / "start.pt")
     trainer = Trainer(cfg(data_dir, tmp_path / "ft", init_from=str(ckpt), steps=2))
     # its weights and statistics, not fresh ones from the data
@@ -188,9 +190,11 @@ def test_calibrate_writes_a_strategy_the_rule_uses(data_dir, tmp_path):
 ])
 def test_calibrate_rejects_bad_config(data_dir, tmp_path, overrides, match):
     from tdhd_rl.calibrate import calibrate
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
     from tdhd_rl.modules import make_policy, save_policy
 
-    checkpoint = save_policy(make_policy(TINY, seed=0), tmp_path / "policy.pt")
+    checkpoint = save_policy(make_policy(TINY, tokenizer=InstructionTokenizer(instructions()), seed=0), tmp_path / "policy.pt")
     with pytest.raises((ValueError, FileNotFoundError), match=match):
         calibrate(calibrate_cfg(checkpoint, data_dir, tmp_path / "s.yaml", **overrides))
 

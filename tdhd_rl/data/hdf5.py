@@ -57,7 +57,7 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
     texts = rollout[keys.INSTRUCTION]
     # a perturbed expert (tdhd_rl.envs.PerturbedExpert) keeps its own action as the label
     applied = rollout[keys.ACTION]
-    label = rollout.get(("expert", "action"), applied)
+    label = rollout.get(keys.EXPERT_ACTION, applied)
     texts = [texts] * rollout.shape[0] if isinstance(texts, str) else list(texts)
     return {
         "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS},

@@ -1,24 +1,27 @@
 """Simulated dual-arm surgical environments (PyBullet) and their scripted experts.
 
+The task suites are objects (:data:`SUITES`, one per ``tasks/<suite>.py``); the envs, the
+hardware env's simulated backend and the experts ask them for everything suite-specific.
+
 >>> from tdhd_rl.envs import make_env, make_expert
 >>> env = make_env("needle_reach", privileged=True, seed=0)   # doctest: +SKIP
 >>> rollout = env.rollout(150, make_expert(env))              # doctest: +SKIP
 """
 from __future__ import annotations
 
-from tdhd_rl.envs.experts import EXPERT_ACTION, EXPERT_DRIVING, PerturbedExpert, PolicyTakeover, expert_action, make_expert
-from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT, Disturbances, Randomization, SurgicalEnv
-from tdhd_rl.envs.tasks import TASKS
+from tdhd_rl.envs.experts import PerturbedExpert, PolicyTakeover, expert_action, make_expert
+from tdhd_rl.envs.surgical_env import Disturbances, Randomization, SurgicalEnv
+from tdhd_rl.envs.tasks import SUITES, TASKS
+from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, STATE_LAYOUT
 
 __all__ = [
     "ACTION_LAYOUT",
     "Disturbances",
-    "EXPERT_ACTION",
-    "EXPERT_DRIVING",
     "PerturbedExpert",
     "PolicyTakeover",
     "Randomization",
     "STATE_LAYOUT",
+    "SUITES",
     "SurgicalEnv",
     "TASKS",
     "expert_action",

@@ -1,12 +1,20 @@
-"""Scripted experts on privileged state: smooth waypoint motion at the control rate.
+"""Scripted experts on privileged state, as TensorDict policies.
 
-One function, :func:`expert_action`, computes the 14-D action of the current stage from the
-privileged state (numpy, true units). It is stateless, so it recovers from any state (a missed
-grasp reopens and retries). The env uses it during reset to produce the state a subtask starts
-from; :func:`make_expert` wraps it as a TensorDict policy that ``env.rollout`` accepts.
-Per-episode style parameters (speed, hover height, grasp offset along the needle, handover
-height, which side the right arm grasps) are drawn by the env with its seeded generator, so
-demonstrations are multimodal where teleoperated ones are, and reproducible.
+Each suite's expert (:meth:`Suite.expert_action <tdhd_rl.envs.tasks.suite.Suite.expert_action>`:
+the needle's :func:`~tdhd_rl.envs.tasks.needle.expert_action`, the tissue's
+:func:`~tdhd_rl.envs.tasks.tissue.tissue_expert_action`) computes the 14-D action of the
+current stage from the privileged state (numpy, true units), with smooth waypoint motion at the
+control rate (:mod:`tdhd_rl.envs.tasks.motion`). It is stateless, so it recovers from any state
+(a missed grasp reopens and retries). The env uses it during reset to produce the state a
+subtask starts from; :func:`make_expert` wraps it as a TensorDict policy that ``env.rollout``
+accepts. Per-episode style parameters (speed, hover height, grasp offset along the needle,
+handover or traction height, which side the right arm grasps; the names of
+``("privileged", "style")`` are the suite's ``style``) are drawn by the env with its seeded
+generator, so demonstrations are multimodal where teleoperated ones are, and reproducible.
+
+>>> from tdhd_rl.envs import make_env, make_expert
+>>> env = make_env("needle_reach", privileged=True, seed=0)   # doctest: +SKIP
+>>> rollout = env.rollout(150, make_expert(env))   # doctest: +SKIP
 """
 from __future__ import annotations
 
@@ -16,206 +24,27 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from tdhd_rl import keys
-from tdhd_rl.envs.geometry import quat_rotate, tool_rotvec
-from tdhd_rl.envs.scene import tool_orientation
+from tdhd_rl.envs.tasks import SUITES
+from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN
+from tdhd_rl.envs.tasks.needle import expert_action
 
-__all__ = ["EXPERT_ACTION", "JAW_CLOSED", "JAW_OPEN", "STYLE", "PerturbedExpert", "PolicyTakeover", "expert_action", "make_expert"]
-
-JAW_OPEN = 0.55
-JAW_CLOSED = 0.0
-#: layout of ("privileged", "style"), drawn per episode by the env: speed factor, hover height
-#: above the grasp point [m], handover height above the pad [m]
-STYLE = ("speed", "hover", "handover")
-#: TCP height above the wire centre when grasping [m]: the jaw tips stay clear of the pad
-GRASP_HEIGHT = 0.0035
-_DT = 1.0 / 30.0
-_MAX_SPEED = 0.07
-
-
-def _jaw_quat(side: str, point: np.ndarray, tangent: np.ndarray, current_quat: np.ndarray) -> np.ndarray:
-    """Nominal tool axis of the arm, jaw closing axis across the wire."""
-    across = np.cross(tangent, [0.0, 0.0, 1.0])
-    # the instrument is symmetric under a half turn about its axis: take the closer one
-    if np.dot(across, quat_rotate(current_quat, [1.0, 0.0, 0.0])) < 0:
-        across = -across
-    return tool_orientation(side, float(point[0]), across)
-
-
-def _toward(current: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
-    delta = goal - current
-    dist = float(np.linalg.norm(delta))
-    # slow down over the last 6 mm for a smooth, precise arrival
-    step = min(dist, max(speed * min(1.0, dist / 0.006), 0.008) * _DT)
-    return current if dist < 1e-9 else current + delta * (step / dist)
-
-
-def _approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, close: bool,
-              height: float = GRASP_HEIGHT, open_jaw: float = JAW_OPEN):
-    """Hover above ``point``, descend with open jaws to ``height`` above it, close when there
-    (if ``close``)."""
-    tcp, quat, jaw = priv[f"tcp_{side}_pos"], priv[f"tcp_{side}_quat"], priv[f"jaw_{side}"]
-    # motion is planned from the current setpoint (as a robot reports it), not the measured
-    # pose: stepping from the measurement would integrate the tracking error
-    setpoint = priv[f"target_{side}_pos"]
-    speed = _MAX_SPEED * float(priv["style"][0])
-    hover_z = point[2] + float(priv["style"][1])
-    grasp = point + np.array([0.0, 0.0, height])
-    goal_quat = _jaw_quat(side, point, tangent, quat)
-    xy_err = float(np.linalg.norm(tcp[:2] - grasp[:2]))
-    if float(jaw.mean()) < 0.05:  # closed on nothing: open and start over
-        return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, open_jaw
-    if xy_err < 0.0008 and tcp[2] < grasp[2] + 0.001:
-        return grasp, goal_quat, (JAW_CLOSED if close else open_jaw)
-    if xy_err < 0.0015 or (xy_err < 0.003 and tcp[2] < hover_z - 0.004):
-        # above the target (or already low and nearly there): descend, correcting sideways
-        return _toward(setpoint, grasp, speed * 0.7), goal_quat, open_jaw
-    if tcp[2] < hover_z - 0.004:  # too low and off target: up first
-        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, open_jaw
-    return _toward(setpoint, np.array([grasp[0], grasp[1], hover_z]), speed), goal_quat, open_jaw
-
-
-def _hold(priv: dict, side: str, pos=None, jaw=None):
-    return (
-        priv[f"target_{side}_pos"] if pos is None else pos,
-        priv[f"tcp_{side}_quat"],
-        float(priv[f"jaw_{side}"].mean()) if jaw is None else jaw,
-    )
-
-
-def expert_action(priv: dict, stage: str) -> np.ndarray:
-    """14-D action for ``stage`` ("reach", "pick" or "regrasp") from the privileged state."""
-    speed = _MAX_SPEED * float(priv["style"][0])
-    grasped_left, grasped_right = bool(priv["grasped"][0]), bool(priv["grasped"][1])
-    surface = float(priv["surface_z"][0])
-    right = _hold(priv, "right", jaw=JAW_OPEN)
-    if stage in ("reach", "pick"):
-        if grasped_left and stage == "pick":
-            tcp = priv["target_left_pos"]
-            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], surface + 0.04]), speed), JAW_CLOSED)
-        else:
-            left = _approach(priv, "left", priv["left_grasp_point"], priv["left_grasp_tangent"], close=stage == "pick")
-    elif stage == "regrasp":
-        tcp_l = priv["target_left_pos"]
-        handover = np.array([0.0, 0.0, surface + float(priv["style"][2])])
-        if grasped_left and not grasped_right:
-            # present the needle with its tangent along x, so its free end points at the
-            # right arm and the two instruments stay apart
-            current = priv["tcp_left_quat"]
-            across = np.array([0.0, 1.0, 0.0])
-            if np.dot(across, quat_rotate(current, [1.0, 0.0, 0.0])) < 0:
-                across = -across
-            left = (_toward(tcp_l, handover, speed * 0.5), tool_orientation("left", handover[0], across), JAW_CLOSED)
-            tangent = priv["left_grasp_tangent"]
-            aligned = abs(float(tangent[0])) > 0.97 * float(np.linalg.norm(tangent[:2]))
-            held_still = aligned and np.linalg.norm(priv["tcp_left_pos"] - handover) < 0.004
-            right = (
-                _approach(priv, "right", priv["right_grasp_point"], priv["right_grasp_tangent"], close=True)
-                if held_still
-                else _hold(priv, "right", jaw=JAW_OPEN)
-            )
-        elif grasped_right:
-            left = _hold(priv, "left", jaw=JAW_OPEN)  # release, stay put
-            right = _hold(priv, "right", jaw=JAW_CLOSED)
-        else:  # dropped: nothing scripted recovers a needle lying loose; open and wait
-            left, right = _hold(priv, "left", jaw=JAW_OPEN), _hold(priv, "right", jaw=JAW_OPEN)
-    else:
-        raise KeyError(f"no expert for stage {stage!r}")
-    out = []
-    for pos, quat, jaw in (left, right):
-        out.extend([*pos, *tool_rotvec(quat), jaw])
-    return np.array(out, dtype=np.float32)
-
-
-#: every stage an expert knows, by the global id the env reports at ("privileged", "stage_id")
-STAGES = ("reach", "pick", "regrasp")
-#: the stages of each suite, indexed by ("privileged", "stage_id"); the suite by "suite_id"
-SUITES = ("needle", "tissue")
-SUITE_STAGES = {"needle": STAGES, "tissue": ("reach", "lift", "resection")}
-
-#: tissue grasp: TCP height relative to the lesion's top centre, and the grasp point's offset
-#: from the nodule's centre toward its free end (away from the pedicle the scissors cut)
-TISSUE_GRASP_HEIGHT = -0.001
-TISSUE_GRASP_OFFSET = 0.002
-TISSUE_FINAL_LIFT = 0.026  #: [m] TCP rise over the grasp height once the lesion is severed
-
-
-def tissue_expert_action(priv: dict, stage: str) -> np.ndarray:
-    """14-D action for a tissue ``stage`` ("reach", "lift" or "resection").
-
-    Reach and lift: the left grasper comes down over the nodule (jaws across its width),
-    closes, and lifts to the episode's traction height. Resection: the left arm keeps the
-    traction; the scissors go to the first remaining connection, open, and close on it
-    (the scene cuts what lies between the blades at the closure); a missed cut re-opens and
-    closes again; once everything is severed the scissors back off and the left arm lifts the
-    lesion clear.
-    """
-    speed = _MAX_SPEED * float(priv["style"][0])
-    lift = float(priv["style"][2])
-    axis = priv["lesion_axis"]  # the nodule's long axis: jaws and blades close across it
-    grasp_point = priv["grasp_point"]
-    grasped = bool(priv["grasped"][0])
-    right = _hold(priv, "right", jaw=JAW_OPEN)
-    grasp_z = float(grasp_point[2]) + TISSUE_GRASP_HEIGHT
-    if stage == "reach" or (not grasped and stage == "lift"):
-        left = _approach(priv, "left", grasp_point, axis, close=stage == "lift", height=TISSUE_GRASP_HEIGHT)
-    elif stage == "lift":
-        tcp = priv["target_left_pos"]
-        left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + lift]), speed * 0.5), JAW_CLOSED)
-    elif stage == "resection":
-        tcp = priv["target_left_pos"]
-        remaining = int(priv["connections"][0])
-        if not grasped:  # lost the lesion: nothing scripted re-grasps under traction; open and wait
-            left = _hold(priv, "left", jaw=JAW_OPEN)
-        elif remaining:
-            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + lift]), speed * 0.5), JAW_CLOSED)
-        else:
-            left = _hold(priv, "left", _toward(tcp, np.array([tcp[0], tcp[1], grasp_z + TISSUE_FINAL_LIFT]), speed * 0.5), JAW_CLOSED)
-        right = _cut(priv, axis, speed) if remaining and grasped else _retreat(priv, speed)
-    else:
-        raise KeyError(f"no tissue expert for stage {stage!r}")
-    out = []
-    for pos, quat, jaw in (left, right):
-        out.extend([*pos, *tool_rotvec(quat), jaw])
-    return np.array(out, dtype=np.float32)
-
-
-def _cut(priv: dict, axis: np.ndarray, speed: float):
-    """Scissors to the first remaining connection: there, close if armed, else (re)open."""
-    target = priv["cut_target"]
-    tcp, setpoint = priv["tcp_right_pos"], priv["target_right_pos"]
-    goal_quat = _jaw_quat("right", target, axis, priv["tcp_right_quat"])
-    armed = bool(priv["scissors_armed"][0])
-    hover_z = float(target[2]) + float(priv["style"][1])
-    xy_err = float(np.linalg.norm(tcp[:2] - target[:2]))
-    z_err = abs(float(tcp[2] - target[2]))
-    blade = float(priv["jaw_right"].mean())
-    if armed and blade < 0.5 and xy_err < 0.003 and z_err < 0.003:
-        return target, goal_quat, JAW_CLOSED  # a closure under way: finish it
-    if xy_err < 0.001 and z_err < 0.001:
-        return target, goal_quat, (JAW_CLOSED if armed and blade > 0.5 else JAW_OPEN)
-    if xy_err < 0.0015 or (xy_err < 0.008 and z_err < 0.003):
-        # above the connection, or beside it at its height (the next one along the pedicle)
-        return _toward(setpoint, target, speed * 0.7), goal_quat, JAW_OPEN
-    if tcp[2] < hover_z - 0.004:
-        return _toward(setpoint, np.array([setpoint[0], setpoint[1], hover_z]), speed), goal_quat, JAW_OPEN
-    return _toward(setpoint, np.array([target[0], target[1], hover_z]), speed), goal_quat, JAW_OPEN
-
-
-def _retreat(priv: dict, speed: float):
-    setpoint = priv["target_right_pos"]
-    up = np.array([setpoint[0], setpoint[1], max(float(setpoint[2]), float(priv["surface_z"][0]) + 0.05)])
-    return _toward(setpoint, up, speed), priv["tcp_right_quat"], JAW_OPEN
+__all__ = [
+    "JAW_CLOSED", "JAW_OPEN", "PerturbedExpert", "PolicyTakeover", "ScriptedExpert", "expert_action", "make_expert",
+    "suite_expert_action",
+]
 
 
 def suite_expert_action(priv: dict) -> np.ndarray:
-    """The expert action for the suite and stage the privileged state names."""
-    suite = SUITES[int(priv.get("suite_id", np.zeros(1)).reshape(-1)[0])]
-    stage = SUITE_STAGES[suite][int(np.asarray(priv["stage_id"]).reshape(-1)[0])]
-    return expert_action(priv, stage) if suite == "needle" else tissue_expert_action(priv, stage)
+    """The expert action for the suite and stage the privileged state names (``suite_id``,
+    ``stage_id``: indices in :data:`~tdhd_rl.envs.tasks.SUITES` and in the suite's stages)."""
+    suite = list(SUITES.values())[int(priv.get("suite_id", np.zeros(1)).reshape(-1)[0])]
+    stage = suite.stages[int(np.asarray(priv["stage_id"]).reshape(-1)[0])]
+    return suite.expert_action(priv, stage)
 
 
 class ScriptedExpert(TensorDictModuleBase):
-    """TensorDict policy over :func:`expert_action`; reads the ``("privileged", ...)`` entries."""
+    """TensorDict policy over the suites' experts (:func:`suite_expert_action`); reads the
+    ``("privileged", ...)`` entries."""
 
     def __init__(self, privileged_keys: list[str]):
         super().__init__()
@@ -248,12 +77,6 @@ def make_expert(env) -> ScriptedExpert:
     return ScriptedExpert(list(spec[keys.PRIVILEGED].keys()))
 
 
-#: where :class:`PerturbedExpert` keeps the expert's own (unperturbed) action: the label
-EXPERT_ACTION = ("expert", "action")
-#: written by :class:`PolicyTakeover`: whether the expert (not the learned policy) chose the action
-EXPERT_DRIVING = ("expert", "driving")
-
-
 class PerturbedExpert(TensorDictModuleBase):
     """Demonstrations with recoveries (DART, Laskey et al. 2017, in its impulse form): the env
     executes the expert's action with, now and then, a one-step offset of an open-jawed arm's
@@ -282,7 +105,7 @@ class PerturbedExpert(TensorDictModuleBase):
         self.steps = 0
         self.rng = np.random.default_rng(seed)
         self.in_keys = list(expert.in_keys)
-        self.out_keys = [keys.ACTION, EXPERT_ACTION]
+        self.out_keys = [keys.ACTION, keys.EXPERT_ACTION]
         self.count = 0  #: offsets applied so far
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -299,7 +122,7 @@ class PerturbedExpert(TensorDictModuleBase):
                     offset[2] = abs(offset[2])
                     row[7 * arm: 7 * arm + 3] += torch.as_tensor(offset, dtype=row.dtype)
                     self.count += 1
-        tensordict.set(EXPERT_ACTION, label)
+        tensordict.set(keys.EXPERT_ACTION, label)
         tensordict.set(keys.ACTION, flat.reshape(label.shape))
         return tensordict
 
@@ -338,7 +161,7 @@ class PolicyTakeover(TensorDictModuleBase):
         self.steps = 0
         self._queue: list[torch.Tensor] = []
         self.in_keys = list(expert.in_keys)
-        self.out_keys = [keys.ACTION, EXPERT_DRIVING]
+        self.out_keys = [keys.ACTION, keys.EXPERT_DRIVING]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims:
@@ -353,5 +176,5 @@ class PolicyTakeover(TensorDictModuleBase):
                     chunk = self.chunk_policy(tensordict.clone()).get(keys.CHUNK)
                 self._queue = list(chunk[: self.execute])
             tensordict.set(keys.ACTION, self._queue.pop(0).to(torch.float32))
-        tensordict.set(EXPERT_DRIVING, torch.tensor(driving))
+        tensordict.set(keys.EXPERT_DRIVING, torch.tensor(driving))
         return tensordict

@@ -1,5 +1,10 @@
-"""The dual-arm surgical scene in PyBullet: two RM65-class arms with dVRK-style instruments, a
-compliant phantom pad and a curved suture needle, cameras, a safety layer and a grasp model.
+"""The dual-arm surgical platform in PyBullet: two RM65-class arms with dVRK-style
+instruments, a compliant phantom pad, cameras, a safety layer and the bookkeeping of grasps.
+
+:class:`PlatformScene` holds no task object: a suite's scene adds its objects to it
+(:class:`~tdhd_rl.envs.needle_scene.NeedleScene`: the suture needle;
+:class:`~tdhd_rl.envs.tissue_scene.TissueScene`: the membrane, the lesion and the scissors)
+through the hooks :meth:`PlatformScene._build_objects` and :meth:`PlatformScene._update_objects`.
 
 Units. Everything this module takes or returns is in metres, radians and seconds at true scale.
 Inside, the simulation runs at ``SIM_SCALE`` x scale (as SurRoL does) because millimetre
@@ -12,12 +17,14 @@ import ctypes
 import math
 import os
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
+
+from tdhd_rl.envs.geometry import convex_hull_contains, limit_rotation, quat_rotate, quat_to_matrix, tool_quat
+from tdhd_rl.envs.platform import ARMS, HOME_TCP, JAW_LIMIT, SceneConfig, tool_axis, tool_orientation
 
 _libc = ctypes.CDLL(None)
 
@@ -42,121 +49,37 @@ def _silence_stdout():
             os.close(saved)
 
 
-
-from tdhd_rl.envs.geometry import (
-    convex_hull_contains,
-    limit_rotation,
-    quat_conj,
-    quat_from_matrix,
-    quat_mul,
-    quat_rotate,
-    quat_to_matrix,
-    tool_quat,
-)
-
-__all__ = ["ARMS", "SIM_SCALE", "SceneConfig", "SurgicalScene", "NeedleGeometry"]
+__all__ = [
+    "ARMS", "ASSET", "JAW_LIMIT", "PlatformScene", "SIM_SCALE", "SceneConfig", "shape_tcp_command", "tool_axis",
+    "tool_orientation",
+]
 
 SIM_SCALE = 5.0
-ARMS = ("left", "right")
 ASSET = Path(__file__).parent / "assets" / "rm65_instrument.urdf"
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 7))
 JAW_JOINTS = ("jaw1_joint", "jaw2_joint")
-JAW_LIMIT = 0.7  # rad, each jaw's opening range [0, JAW_LIMIT]
-
-
-@dataclass
-class NeedleGeometry:
-    """A semicircular suture needle. In its own frame the arc is ``R (cos t, sin t, 0)`` for
-    ``t`` in [-pi/2, pi/2]: the centre at the origin, the midpoint at ``(R, 0, 0)``, the arc plane
-    normal along +z and the curvature direction (midpoint -> centre) along -x."""
-
-    radius: float = 0.012  #: arc radius [m]
-    wire_radius: float = 0.0005  #: [m]
-    segments: int = 10
-    mass: float = 0.01  #: [kg] (heavier than a real needle: Bullet is unstable below ~10 g)
-
-    def point(self, t: float) -> np.ndarray:
-        return np.array([self.radius * math.cos(t), self.radius * math.sin(t), 0.0])
-
-    def tangent(self, t: float) -> np.ndarray:
-        return np.array([-math.sin(t), math.cos(t), 0.0])
-
-
-@dataclass
-class SceneConfig:
-    """Scene geometry, control and camera settings (true scale)."""
-
-    image_size: tuple[int, int] = (64, 64)  #: (height, width) of every camera
-    control_hz: float = 30.0
-    physics_hz: float = 240.0
-    #: world positions of the arm bases; the left arm faces +x, the right arm faces -x
-    base_offset: float = 0.40
-    phantom_size: tuple[float, float, float] = (0.16, 0.16, 0.02)
-    phantom_stiffness: float = 3000.0  #: contact stiffness of the compliant pad (sim units)
-    phantom_damping: float = 50.0
-    needle: NeedleGeometry = field(default_factory=NeedleGeometry)
-    #: Cartesian workspace box for TCP targets [m]
-    workspace_low: tuple[float, float, float] = (-0.12, -0.12, 0.021)
-    workspace_high: tuple[float, float, float] = (0.12, 0.12, 0.20)
-    max_speed: float = 0.08  #: TCP translational speed limit [m/s]
-    max_angular_speed: float = 1.5  #: TCP rotational speed limit [rad/s]
-    max_jaw_speed: float = 4.0  #: jaw opening speed limit [rad/s]
-    exterior_eye: tuple[float, float, float] = (0.0, -0.15, 0.17)
-    exterior_target: tuple[float, float, float] = (0.0, 0.0, 0.03)
-    fov: float = 50.0  #: vertical field of view of every camera [deg]
-    #: grasp model: a grasp holds a torque up to grip_torque * cos(misalignment) about the jaw
-    #: closing axis; beyond it the needle slips (rotates) at slip_rate per N m of excess
-    grip_torque: float = 2e-4
-    slip_rate: float = 2000.0
-    max_grasp_misalignment: float = math.radians(35.0)
-
-    @property
-    def substeps(self) -> int:
-        return int(round(self.physics_hz / self.control_hz))
-
-    @property
-    def surface_z(self) -> float:
-        return self.phantom_size[2]
 
 
 # IK seed: tool 20 deg from vertical over the centre with the bases 0.40 m out, elbow up
 # (tests/test_arm_asset.py); the scene solves its own home pose from it.
 IK_SEED = (0.0, 0.2845, 1.4967, 0.0, 1.0113, -1.5708)
-#: home TCP position per arm [m]
-HOME_TCP = {"left": (-0.05, 0.0, 0.09), "right": (0.05, 0.0, 0.09)}
 
 
-def tool_axis(side: str, x: float) -> np.ndarray:
-    """Nominal tool axis (shaft -> jaw tips) of an arm whose TCP is at world ``x``.
+class PlatformScene:
+    """One PyBullet world (DIRECT mode) with the dual-arm platform and no task object.
 
-    The shaft comes in from the arm's own side, tilted from vertical by 20 deg + 10 deg *
-    u / 0.10 m (u = x for the left arm, -x for the right), the range over which IK is validated
-    (tests/test_arm_asset.py). Tilted shafts keep the two instruments' motor packs apart when
-    their jaws meet at a handover.
+    It moves the arms to safety-filtered TCP targets, keeps the grasps the suite's scene makes
+    and renders cameras. A suite's scene subclasses it and adds its objects: it builds them in
+    :meth:`_build_objects` (after the pad, before the arms: body creation order is part of what
+    an episode simulates), sets :attr:`graspable` (the body the jaws close on) and updates its
+    grasp model in :meth:`_update_objects`, called after every control period's physics.
+
+    >>> scene = PlatformScene(SceneConfig(image_size=(8, 8)))   # doctest: +SKIP
+    >>> scene.reset(phantom_xy=np.zeros(2)); scene.step_physics()   # doctest: +SKIP
     """
-    sign = 1.0 if side == "left" else -1.0
-    beta = math.radians(20.0 + 10.0 * float(np.clip(sign * x, -0.1, 0.1)) / 0.10)
-    return np.array([sign * math.sin(beta), 0.0, -math.cos(beta)])
 
-
-def tool_orientation(side: str, x: float, across: np.ndarray) -> np.ndarray:
-    """Quaternion with the jaw closing axis along the horizontal ``across`` and the tool axis
-    as close to the nominal one as that allows (its component along ``across`` removed, so
-    both jaws sit at the same height above the pad)."""
-    xa = np.array([across[0], across[1], 0.0], dtype=float)
-    xa /= max(np.linalg.norm(xa), 1e-9)
-    z = tool_axis(side, x)
-    z = z - np.dot(z, xa) * xa
-    z /= np.linalg.norm(z)
-    return quat_from_matrix(np.stack([xa, np.cross(z, xa), z], axis=1))
-
-
-class SurgicalScene:
-    """One PyBullet world (DIRECT mode) with the dual-arm platform.
-
-    The scene knows nothing about tasks: it moves the arms to safety-filtered TCP targets,
-    manages grasps and renders cameras. Tasks read its privileged state.
-    """
+    #: the body the grasp model attaches to (none on the bare platform)
+    graspable: int | None = None
 
     def __init__(self, config: SceneConfig | None = None):
         self.cfg = config or SceneConfig()
@@ -200,9 +123,7 @@ class SurgicalScene:
         self.table = c.createMultiBody(0, table_col, table_vis)
 
     def _build_objects(self) -> None:
-        """What the tasks manipulate: here the needle."""
-        self.needle = self._build_needle()
-        self.graspable = self.needle  #: the body the grasp model attaches to
+        """What the suite manipulates, built between the pad and the arms: nothing here."""
 
     #: the instrument of each arm (a URDF in ``assets``)
     instruments = {"left": ASSET, "right": ASSET}
@@ -273,41 +194,10 @@ class SurgicalScene:
             raise RuntimeError(f"the {side} arm cannot reach its home pose {HOME_TCP[side]} (got {pos}).")
         return [sol[index[j]] for j in arm["arm_joints"]]
 
-    def _build_needle(self) -> int:
-        c, g, S = self.client, self.cfg.needle, SIM_SCALE
-        ts = np.linspace(-math.pi / 2, math.pi / 2, g.segments + 1)
-        positions, orientations, lengths = [], [], []
-        for a, b in zip(ts[:-1], ts[1:]):
-            pa, pb = g.point(a) * S, g.point(b) * S
-            mid, d = (pa + pb) / 2, pb - pa
-            z = d / np.linalg.norm(d)
-            x = np.array([0.0, 0.0, 1.0])
-            y = np.cross(z, x)
-            positions.append(mid.tolist())
-            orientations.append(quat_from_matrix(np.stack([x, y, z], axis=1)).tolist())
-            lengths.append(float(np.linalg.norm(d)))
-        n = g.segments
-        col = c.createCollisionShapeArray(
-            [p.GEOM_CAPSULE] * n, radii=[g.wire_radius * S] * n, lengths=lengths,
-            collisionFramePositions=positions, collisionFrameOrientations=orientations,
-        )
-        vis = c.createVisualShapeArray(
-            # drawn thicker than it collides, so it spans pixels at 64 x 64
-            [p.GEOM_CYLINDER] * n, radii=[g.wire_radius * S * 3.0] * n, lengths=lengths,
-            visualFramePositions=positions, visualFrameOrientations=orientations,
-        )
-        # PyBullet poses a base by its centre of mass: keep the offset to convert (needle_pose)
-        self._needle_com = np.array([2 * g.radius / math.pi, 0.0, 0.0])
-        body = c.createMultiBody(
-            g.mass, col, vis, basePosition=[0, 0, 1], baseInertialFramePosition=(self._needle_com * S).tolist()
-        )
-        c.changeVisualShape(body, -1, rgbaColor=[0.1, 0.9, 0.2, 1])
-        c.changeDynamics(body, -1, lateralFriction=0.9, spinningFriction=0.001, rollingFriction=0.0005)
-        return body
-
     # -- state ------------------------------------------------------------------------------------
-    def reset(self, *, needle_xy: np.ndarray, needle_yaw: float, phantom_xy: np.ndarray) -> None:
-        """Arms home with jaws open, phantom and needle placed, no grasps."""
+    def reset(self, *, phantom_xy: np.ndarray) -> None:
+        """Rebuild the world: arms home with jaws open, the pad at ``phantom_xy``, no grasps
+        (a suite's scene then places its objects)."""
         c, S, cfg = self.client, SIM_SCALE, self.cfg
         self._build()
         c.resetBasePositionAndOrientation(self.phantom, [S * phantom_xy[0], S * phantom_xy[1], S * cfg.surface_z / 2], [0, 0, 0, 1])
@@ -319,39 +209,12 @@ class SurgicalScene:
             pos, quat = self.tcp_pose(side)
             self.targets[side] = {"pos": pos, "quat": quat, "jaw": JAW_LIMIT * 0.8}
             self._command(side)
-        self.place_needle(needle_xy, needle_yaw)
-
-    def place_needle(self, xy: np.ndarray, yaw: float) -> None:
-        """Lay the needle flat on the phantom with its midpoint at ``xy`` and tangent at ``yaw``."""
-        c, S, g = self.client, SIM_SCALE, self.cfg.needle
-        quat = np.array(c.getQuaternionFromEuler([0, 0, yaw]))
-        # frame origin (arc centre) such that the midpoint (R, 0, 0) lands on xy
-        centre = np.array([xy[0], xy[1], 0.0]) - quat_rotate(quat, g.point(0.0))
-        centre[2] = self.cfg.surface_z + g.wire_radius
-        com = centre + quat_rotate(quat, self._needle_com)
-        c.resetBasePositionAndOrientation(self.needle, (com * S).tolist(), quat.tolist())
-        c.resetBaseVelocity(self.needle, [0, 0, 0], [0, 0, 0])
 
     def shift_phantom(self, dxy: np.ndarray) -> None:
-        """Move the pad by ``dxy`` [m] (a disturbance); a needle lying loose on it moves along."""
+        """Move the pad by ``dxy`` [m] (a disturbance)."""
         c, S = self.client, SIM_SCALE
         pos, quat = c.getBasePositionAndOrientation(self.phantom)
         c.resetBasePositionAndOrientation(self.phantom, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
-        if not any(self.grasped(side) for side in ARMS):
-            pos, quat = c.getBasePositionAndOrientation(self.needle)
-            c.resetBasePositionAndOrientation(self.needle, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
-
-    def needle_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Pose of the needle frame (origin at the arc centre, see :class:`NeedleGeometry`)."""
-        com, quat = self.client.getBasePositionAndOrientation(self.needle)
-        quat = np.array(quat)
-        return np.array(com) / SIM_SCALE - quat_rotate(quat, self._needle_com), quat
-
-    def needle_point(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """World position and tangent of the needle's arc at parameter ``t`` (0 = midpoint)."""
-        pos, quat = self.needle_pose()
-        g = self.cfg.needle
-        return pos + quat_rotate(quat, g.point(t)), quat_rotate(quat, g.tangent(t))
 
     def tcp_pose(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         arm = self.arms[side]
@@ -442,10 +305,13 @@ class SurgicalScene:
         )
 
     def step_physics(self) -> None:
+        """One control period: ``cfg.substeps`` physics steps, then the objects' update."""
         for _ in range(self.cfg.substeps):
             self.client.stepSimulation()
-        for side in ARMS:
-            self._update_grasp(side)
+        self._update_objects()
+
+    def _update_objects(self) -> None:
+        """The suite's grasp model (and whatever else its objects do) after the physics."""
 
     # -- grasp model ------------------------------------------------------------------------------
     def grasped(self, side: str) -> bool:
@@ -458,75 +324,6 @@ class SurgicalScene:
             for jaw in self.arms[side]["jaws"]:
                 self.client.setCollisionFilterPair(self.arms[side]["body"], self.graspable, jaw, -1, 1)
             self.grasps[side] = None
-
-    def _update_grasp(self, side: str) -> None:
-        """Attach with both jaws in contact and closing; detach on opening; slip under torque."""
-        c, arm, cfg = self.client, self.arms[side], self.cfg
-        closing = self.targets[side]["jaw"] < 0.2
-        if self.grasps[side] is not None:
-            if not closing:
-                self.release(side)
-            else:
-                self._slip(side)
-            return
-        if not closing or not all(self.jaw_contacts(side)):
-            return
-        tcp_pos, tcp_quat = self.tcp_pose(side)
-        # misalignment: angle between the jaw closing axis and the plane normal to the wire
-        t = self._closest_arc_parameter(tcp_pos)
-        _, tangent = self.needle_point(t)
-        closing_axis = quat_rotate(tcp_quat, [1.0, 0.0, 0.0])
-        misalignment = math.asin(min(1.0, abs(float(np.dot(closing_axis, tangent)))))
-        if misalignment > cfg.max_grasp_misalignment:
-            return  # the jaws squeeze the wire out instead of holding it
-        # the constraint's child frame is the needle's centre-of-mass frame (sim units)
-        com_pos, com_quat = c.getBasePositionAndOrientation(self.needle)
-        rel_pos, rel_quat = c.multiplyTransforms(
-            *c.invertTransform((tcp_pos * SIM_SCALE).tolist(), tcp_quat.tolist()), com_pos, com_quat
-        )
-        cid = c.createConstraint(
-            arm["body"], arm["tcp"], self.needle, -1, p.JOINT_FIXED, [0, 0, 0],
-            parentFramePosition=rel_pos, childFramePosition=[0, 0, 0], parentFrameOrientation=rel_quat,
-        )
-        c.changeConstraint(cid, maxForce=200.0)
-        for jaw in arm["jaws"]:
-            c.setCollisionFilterPair(arm["body"], self.needle, jaw, -1, 0)
-        self.grasps[side] = {
-            "cid": cid, "rel_pos": np.array(rel_pos), "rel_quat": np.array(rel_quat),
-            "t": t, "misalignment": misalignment,
-        }
-
-    def _closest_arc_parameter(self, world_point: np.ndarray) -> float:
-        n_pos, n_quat = self.needle_pose()
-        local = quat_rotate(quat_conj(n_quat), world_point - n_pos)
-        return float(np.clip(math.atan2(local[1], local[0]), -math.pi / 2, math.pi / 2))
-
-    def _slip(self, side: str) -> None:
-        """Rotate the held needle about the jaw closing axis where gravity out-torques the grip."""
-        c, cfg, g = self.client, self.cfg, self.grasps[side]
-        tcp_pos, tcp_quat = self.tcp_pose(side)
-        n_pos, n_quat = self.needle_pose()
-        com = n_pos + quat_rotate(n_quat, [2 * cfg.needle.radius / math.pi, 0.0, 0.0])
-        axis = quat_rotate(tcp_quat, [1.0, 0.0, 0.0])
-        torque = float(np.dot(np.cross(com - tcp_pos, [0.0, 0.0, -9.81 * cfg.needle.mass]), axis))
-        capacity = cfg.grip_torque * math.cos(g["misalignment"])
-        excess = abs(torque) - capacity
-        if excess <= 0 and not g.get("slip", 0.0):
-            return
-        angle = math.copysign(max(excess, 0.0) * cfg.slip_rate / cfg.control_hz, torque)
-        angle += g.pop("slip", 0.0)
-        # rotate the needle frame (relative to the TCP) about the TCP x axis
-        rot = np.array(c.getQuaternionFromAxisAngle([1.0, 0.0, 0.0], angle))
-        rel_pos = quat_rotate(rot, g["rel_pos"])
-        rel_quat = quat_mul(rot, g["rel_quat"])
-        g["rel_pos"], g["rel_quat"] = rel_pos, rel_quat
-        # a constraint's parent frame cannot be changed in place: replace it
-        c.removeConstraint(g["cid"])
-        g["cid"] = c.createConstraint(
-            self.arms[side]["body"], self.arms[side]["tcp"], self.needle, -1, p.JOINT_FIXED, [0, 0, 0],
-            parentFramePosition=rel_pos.tolist(), childFramePosition=[0, 0, 0], parentFrameOrientation=rel_quat.tolist(),
-        )
-        c.changeConstraint(g["cid"], maxForce=200.0)
 
     # -- cameras -----------------------------------------------------------------------------------
     def render(self, camera: str, *, depth: bool = False):

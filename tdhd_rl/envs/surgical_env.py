@@ -8,34 +8,19 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
-from tdhd_rl.envs.experts import SUITE_STAGES, SUITES, suite_expert_action
+from tdhd_rl.envs.experts import suite_expert_action
 from tdhd_rl.envs.geometry import tool_rotvec
-from tdhd_rl.envs.language import INSTRUCTIONS, TOKENIZER
-from tdhd_rl.envs.scene import ARMS, JAW_LIMIT, SceneConfig, SurgicalScene
-from tdhd_rl.envs.tasks import TASKS, TaskSpec
-from tdhd_rl.envs.tasks import needle as needle_tasks
-from tdhd_rl.envs.tasks import tissue as tissue_tasks
-from tdhd_rl.envs.tissue_scene import TissueConfig, TissueProperties, TissueScene
+from tdhd_rl.envs.platform import ARMS
+from tdhd_rl.envs.tasks import SUITES, TASKS, TaskSpec, suite_id
+from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, SAFETY_FLAGS, STATE_LAYOUT, task_specs
 
+# ACTION_LAYOUT, STATE_LAYOUT, SAFETY_FLAGS and task_specs live in tdhd_rl.envs.tasks.spec (no
+# simulator there); they stay importable from here, where users have imported them from
 __all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "SAFETY_FLAGS", "STATE_LAYOUT", "SurgicalEnv", "task_specs"]
-
-#: 14-D action, per arm (left first): target TCP position in the world frame [m] (3), target
-#: TCP orientation as a rotation vector relative to the tool-down frame [rad] (3), jaw opening
-#: per jaw [rad] (1, 0 = closed, 0.7 = fully open).
-ACTION_LAYOUT = (
-    ("left_pos", 3), ("left_rot", 3), ("left_jaw", 1),
-    ("right_pos", 3), ("right_rot", 3), ("right_jaw", 1),
-)
-#: ("observation", "state") concatenates: joint positions [rad] (6 left, 6 right); TCP poses
-#: (per arm position [m] and rotation vector relative to tool-down [rad]); the four instrument
-#: motor readings (jaw1, jaw2 angle [rad], left then right).
-STATE_LAYOUT = ((keys.JOINT_POS, 12), (keys.TCP_POSE, 12), (keys.INSTRUMENT, 4))
-SAFETY_FLAGS = ("workspace", "velocity", "jaw")
-
 
 @dataclass
 class Randomization:
@@ -68,17 +53,18 @@ class SurgicalEnv(EnvBase):
 
     Observations follow torchrl's canonical VLA layout (see ``docs/envs.md``): three camera views
     (exterior RGB-D, left- and right-wrist RGB) as uint8 ``3 x H x W``, the proprioception
-    (:data:`STATE_LAYOUT`), the stage index, the stage instruction (text and token ids), the
+    (:data:`STATE_LAYOUT`), the stage index, the stage instruction (text), the
     success of every stage at ``("success", <stage>)`` and the safety layer's clamp flags at
     ``("safety", <flag>)``. With ``privileged=True`` the simulator state the experts and success
-    checks use is exposed at ``("privileged", ...)``.
+    checks use is exposed at ``("privileged", ...)``. Everything suite-specific (scene, placement,
+    success predicates, privileged extras, disturbances of the objects, expert) comes from the
+    task's suite object (:data:`tdhd_rl.envs.tasks.SUITES`), at :attr:`suite`.
 
     The env honours the chunk executor's ``"render_observation"`` flag: it renders the cameras
     only where the flag is True or the episode ends; other steps return the last frames.
 
     Keyword Args:
-        task (str): a key of ``TASKS``: ``needle_reach``, ``needle_pick``, ``needle_regrasp``,
-            ``needle``.
+        task (str): a key of ``TASKS`` (``needle_reach``, ..., ``tissue``).
         image_size (tuple): (height, width) of every camera. Defaults to (64, 64).
         privileged (bool): expose ``("privileged", ...)``. Defaults to False.
         randomization (Randomization | dict): initial-state randomization.
@@ -120,12 +106,12 @@ class SurgicalEnv(EnvBase):
             raise ValueError(f"stiffness_variation must be in [0, 1), got {self.disturbances.stiffness_variation!r}.")
         super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
         self.privileged = bool(privileged)
-        self.suite = self.spec_task.suite
-        size = tuple(int(v) for v in image_size)
-        self.scene = TissueScene(TissueConfig(image_size=size)) if self.suite == "tissue" else SurgicalScene(SceneConfig(image_size=size))
+        #: the task's suite object: everything suite-specific is asked of it
+        self.suite = SUITES[self.spec_task.suite]
+        self.scene = self.suite.make_scene(image_size=tuple(int(v) for v in image_size))
         self.scene.camera_jitter = self.disturbances.camera_jitter
         self.stages = self.spec_task.stages
-        self.instructions = [INSTRUCTIONS[self.spec_task.suite][s] for s in self.stages]
+        self.instructions = [self.suite.instructions[s] for s in self.stages]
         self._rng = np.random.default_rng()
         self._make_specs()
         self._frames: dict | None = None
@@ -152,57 +138,19 @@ class SurgicalEnv(EnvBase):
             out[f"tcp_{side}_pos"], out[f"tcp_{side}_quat"] = pos, quat
             out[f"jaw_{side}"] = scene.jaw_angles(side)
             out[f"target_{side}_pos"] = scene.targets[side]["pos"]
-        if self.suite == "tissue":
-            out.update(self._tissue_privileged())
-        else:
-            out.update(self._needle_privileged())
+        out.update(self.suite.privileged(scene, grasp_t=self._style_t))
         out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
         out["style"] = self._style.astype(np.float32)
         out["surface_z"] = np.array([scene.cfg.surface_z])
-        if self.suite == "needle":
-            out["needle_pos"], out["needle_quat"] = scene.needle_pose()
-            out["midpoint"] = scene.needle_point(0.0)[0]
-        out["stage_id"] = np.array(SUITE_STAGES[self.suite].index(self._current_stage()), dtype=np.int64)
-        out["suite_id"] = np.array([SUITES.index(self.suite)], dtype=np.int64)
-        return out
-
-    def _needle_privileged(self) -> dict[str, np.ndarray]:
-        scene, out = self.scene, {}
-        out["left_grasp_point"], out["left_grasp_tangent"] = scene.needle_point(self._style_t[0])
-        # the right arm takes the end of the arc on its own side (+x), clear of the left jaws
-        t = self._style_t[1]
-        if scene.needle_point(-t)[0][0] > scene.needle_point(t)[0][0]:
-            t = -t
-        out["right_grasp_point"], out["right_grasp_tangent"] = scene.needle_point(t)
-        return out
-
-    def _tissue_privileged(self) -> dict[str, np.ndarray]:
-        from tdhd_rl.envs.experts import TISSUE_GRASP_OFFSET
-        from tdhd_rl.envs.geometry import quat_rotate
-
-        scene, out = self.scene, {}
-        pos, quat = scene.lesion_pose()
-        axis = quat_rotate(quat, [0.0, 1.0, 0.0])  # long axis, toward the free end
-        out["lesion_pos"], out["lesion_quat"] = pos, quat
-        out["lesion_point"] = scene.lesion_point()
-        out["lesion_axis"] = axis
-        out["grasp_point"] = scene.lesion_point() + axis * TISSUE_GRASP_OFFSET
-        pedicle = scene.pedicle_points()
-        out["cut_target"] = pedicle[0] if len(pedicle) else np.zeros(3)
-        out["connections"] = np.array([len(scene.connections)], dtype=np.float32)
-        out["scissors_armed"] = np.array([scene.scissors_armed], dtype=np.float32)
-        out["cuts"] = np.array([scene.cuts], dtype=np.float32)
-        out["tears"] = np.array([scene.tears], dtype=np.float32)
-        out["strain"] = np.array([scene.connection_strain()], dtype=np.float32)
-        out["deformation"] = np.array([scene.membrane_deformation()], dtype=np.float32)
+        out["stage_id"] = np.array(self.suite.stages.index(self._current_stage()), dtype=np.int64)
+        out["suite_id"] = np.array([suite_id(self.suite.name)], dtype=np.int64)
         return out
 
     def _frame(self) -> dict:
-        return (tissue_tasks.lesion_frame if self.suite == "tissue" else needle_tasks.needle_frame)(self.scene)
+        return self.suite.frame(self.scene)
 
     def _stage_success(self, stage: str) -> bool:
-        tasks = tissue_tasks if self.suite == "tissue" else needle_tasks
-        return tasks.stage_success(stage, self.scene, self._reference)
+        return self.suite.stage_success(stage, self.scene, self._reference)
 
     def _current_stage(self) -> str:
         return self.stages[min(self._stage, len(self.stages) - 1)]
@@ -233,7 +181,6 @@ class SurgicalEnv(EnvBase):
             "tcp_pose": f32(tcp),
             "instrument": f32(instrument),
             "stage": torch.tensor(min(self._stage, len(self.stages) - 1), dtype=torch.int64),
-            "instruction_tokens": torch.from_numpy(TOKENIZER.encode(text)),
         }
         out = {
             keys.OBSERVATION: obs,
@@ -259,26 +206,10 @@ class SurgicalEnv(EnvBase):
         t_right = rng.uniform(0.9, 1.2)
         self._style_t = (rng.uniform(-0.1, 0.1), t_right)
         phantom_xy = rng.uniform(-r.phantom_xy, r.phantom_xy, 2)
-        if self.suite == "tissue":
-            # style[2] is the traction height [m] (TCP rise over the grasp) in this suite
-            self._style[2] = rng.uniform(0.009, 0.013)
-            low, high = r.stiffness
-            v = self.disturbances.stiffness_variation
-            stiffness = rng.uniform(low * (1 - v), high * (1 + v))
-            self.scene.reset_tissue(
-                lesion_xy=phantom_xy + rng.uniform(-r.lesion_xy, r.lesion_xy, 2),
-                # the pedicle faces the scissors (+x, the right arm) and the free end the
-                # grasper, so the two instruments never cross: yaw pi/2 +- the range
-                lesion_yaw=math.pi / 2 + float(rng.uniform(-r.lesion_yaw, r.lesion_yaw)),
-                phantom_xy=phantom_xy,
-                tissue=TissueProperties(stiffness=float(stiffness)),
-            )
-        else:
-            self.scene.reset(
-                needle_xy=phantom_xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
-                needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)),
-                phantom_xy=phantom_xy,
-            )
+        # the suite's per-trial draws (and style redraws) come before its objects' placement:
+        # the order of the draws is what a seed reproduces
+        trial = self.suite.sample_trial(rng, self._style, r, self.disturbances)
+        self.suite.place(self.scene, rng, r, phantom_xy=phantom_xy, **trial)
 
         d = self.disturbances
         self._shift_step = int(rng.integers(10, max(11, self.max_steps // 2))) if d.phantom_shift else -1
@@ -294,20 +225,18 @@ class SurgicalEnv(EnvBase):
         """Produce the state the predecessor stages leave, with the expert, without rendering
         and without disturbances (they act on the evaluated stage only)."""
         disturbances, self.disturbances = self.disturbances, Disturbances()
-        if self.suite == "tissue":
-            self.scene.boundary_drift = 0.0
+        self.suite.set_disturbances(self.scene, self.disturbances)
         try:
             return self._run_expert_stages()
         finally:
             self.disturbances = disturbances
-            if self.suite == "tissue":
-                self.scene.boundary_drift = disturbances.boundary_drift
+            self.suite.set_disturbances(self.scene, disturbances)
 
     def _run_expert_stages(self) -> bool:
         for stage in self.spec_task.setup_stages:
-            for _ in range(TASKS[f"{self.spec_task.suite}_{stage}"].max_steps):
+            for _ in range(self.suite.subtask(stage).max_steps):
                 priv = self._privileged()
-                priv["stage_id"] = np.array(SUITE_STAGES[self.suite].index(stage))
+                priv["stage_id"] = np.array(self.suite.stages.index(stage))
                 self._apply(suite_expert_action(priv))
                 if self._stage_success(stage):
                     break
@@ -352,8 +281,7 @@ class SurgicalEnv(EnvBase):
             scene.set_target(side, target, tracking_error=noise)
             for k, v in clamped.items():
                 flags[k] |= v
-            if d.needle_slip and self.suite == "needle" and scene.grasped(side) and self._rng.random() < d.needle_slip:
-                scene.grasps[side]["slip"] = float(self._rng.normal(0.0, d.slip_angle))
+            self.suite.disturb_grasp(scene, side, self._rng, d)
         if self._steps == self._shift_step:
             scene.shift_phantom(self._rng.normal(0.0, d.phantom_shift, 2))
         scene.step_physics()
@@ -413,40 +341,3 @@ def _dataclass(cls, value):
         return cls(**dict(value))
     except TypeError as err:
         raise ValueError(f"bad {cls.__name__} options {dict(value)!r}: {err}") from None
-
-
-def task_specs(cfg: SceneConfig, stages: tuple[str, ...], instructions: list[str]) -> dict:
-    """The observation / action / reward / done / state specs of a task env, shared by the
-    simulated env and the hardware env (:class:`~tdhd_rl.envs.hardware.HardwareDualArmEnv`),
-    so a policy trained in simulation runs on the robot unchanged."""
-    h, w = cfg.image_size
-    flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool)  # noqa: E731
-    obs = Composite(
-        image=Composite({cam: Unbounded((3, h, w), dtype=torch.uint8) for cam in keys.CAMERAS}),
-        depth=Composite({keys.EXTERIOR: Unbounded((1, h, w), dtype=torch.float32)}),
-        state=Unbounded((sum(n for _, n in STATE_LAYOUT),)),
-        stage=Bounded(0, len(stages) - 1, shape=(), dtype=torch.int64),
-        instruction_tokens=Bounded(0, TOKENIZER.vocab_size - 1, shape=(TOKENIZER.length,), dtype=torch.int64),
-    )
-    for key, n in STATE_LAYOUT:
-        obs[key[1:]] = Unbounded((n,))
-    observation = Composite(
-        {
-            keys.OBSERVATION: obs,
-            keys.INSTRUCTION: NonTensor(shape=(), example_data=instructions[0]),
-            keys.SUCCESS: Composite({s: flag() for s in stages}),
-            keys.SAFETY: Composite({f: flag() for f in SAFETY_FLAGS}),
-            keys.RENDER: Categorical(2, shape=(), dtype=torch.bool),
-        }
-    )
-    low, high = [], []
-    for _ in ARMS:
-        low += [*cfg.workspace_low, -math.pi, -math.pi, -math.pi, 0.0]
-        high += [*cfg.workspace_high, math.pi, math.pi, math.pi, JAW_LIMIT]
-    return {
-        "observation": observation,
-        "state": Composite({keys.RENDER: Categorical(2, shape=(), dtype=torch.bool)}),
-        "action": Bounded(torch.tensor(low), torch.tensor(high), shape=(14,)),
-        "reward": Unbounded((1,)),
-        "done": Composite({k: flag() for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)}),
-    }

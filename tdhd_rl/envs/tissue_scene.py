@@ -1,6 +1,7 @@
 """The tissue suite's scene: a deformable phantom membrane with a lesion, a grasper and scissors.
 
-Model (true scale, the simulation runs at ``SIM_SCALE`` x like the needle scene):
+The platform (:class:`~tdhd_rl.envs.scene.PlatformScene`) with the tissue suite's objects. Model
+(true scale, the simulation runs at ``SIM_SCALE`` x like every scene):
 
 - **Phantom.** A square mass-spring membrane (PyBullet soft body, ``loadSoftBody`` with
   structural and bending springs) lying on the rigid pad, its border anchored to the pad. It
@@ -37,9 +38,10 @@ import numpy as np
 import pybullet as p
 
 from tdhd_rl.envs.geometry import quat_conj, quat_rotate
-from tdhd_rl.envs.scene import ARMS, ASSET, SIM_SCALE, SceneConfig, SurgicalScene
+from tdhd_rl.envs.platform import ARMS, SceneConfig
+from tdhd_rl.envs.scene import ASSET, SIM_SCALE, PlatformScene
 
-__all__ = ["CUT_ANGLE", "OPEN_ANGLE", "SCISSORS", "TissueProperties", "TissueScene"]
+__all__ = ["CUT_ANGLE", "OPEN_ANGLE", "SCISSORS", "TissueConfig", "TissueProperties", "TissueScene"]
 
 SCISSORS = ASSET.with_name("rm65_scissors.urdf")
 CUT_ANGLE = 0.08  #: [rad] blade angle below which a closure cuts
@@ -70,7 +72,7 @@ class TissueProperties:
 
 @dataclass
 class TissueConfig(SceneConfig):
-    """Scene settings of the tissue suite (the needle scene's plus the membrane and lesion)."""
+    """Scene settings of the tissue suite: the platform's plus the membrane and the lesion."""
 
     membrane_size: float = 0.030  #: side of the square membrane [m]
     #: nodes per side (5 mm spacing): the soft body's cost grows fast with its node count
@@ -85,9 +87,9 @@ class TissueConfig(SceneConfig):
         return self.membrane_size / (self.membrane_nodes - 1)
 
 
-class TissueScene(SurgicalScene):
-    """The dual-arm scene with the deformable phantom, the lesion, grasper (left) and scissors
-    (right). Same control, cameras and safety layer as :class:`SurgicalScene`."""
+class TissueScene(PlatformScene):
+    """The platform with the deformable phantom, the lesion, grasper (left) and scissors
+    (right). Same control, cameras and safety layer as every :class:`PlatformScene`."""
 
     instruments = {"left": ASSET, "right": SCISSORS}
     #: disturbance: slide speed of the held nodule toward its pedicle per unit of excess strain
@@ -118,7 +120,6 @@ class TissueScene(SurgicalScene):
         )
 
     def _build_objects(self) -> None:
-        self.needle = None
         centre, yaw = self._layout or (np.zeros(2), 0.0)
         self._membrane_frame = (np.asarray(centre, dtype=float), float(yaw))
         self.membrane = self._build_membrane(centre, yaw)
@@ -201,12 +202,9 @@ class TissueScene(SurgicalScene):
         # membrane frame: centred on the pedicle, rows along the lesion's x
         self._layout = (pedicle, float(lesion_yaw))
         self._phantom_xy = np.asarray(phantom_xy, dtype=float)  # the pad is placed before the membrane anchors to it
-        super().reset(needle_xy=np.zeros(2), needle_yaw=0.0, phantom_xy=phantom_xy)
+        super().reset(phantom_xy=phantom_xy)
         self._place_lesion(lesion_xy, lesion_yaw)
         self._connect()
-
-    def place_needle(self, xy, yaw) -> None:  # the tissue scene has no needle
-        return
 
     def _place_lesion(self, xy, yaw) -> None:
         c, cfg, S = self.client, self.cfg, SIM_SCALE
@@ -270,12 +268,6 @@ class TissueScene(SurgicalScene):
         """Largest node displacement from its rest position [m] (how much the phantom deforms)."""
         return float(np.linalg.norm(self.membrane_nodes() - self._rest, axis=1).max())
 
-    def shift_phantom(self, dxy: np.ndarray) -> None:
-        """Move the pad by ``dxy`` [m]; the membrane, anchored to it, follows."""
-        c, S = self.client, SIM_SCALE
-        pos, quat = c.getBasePositionAndOrientation(self.phantom)
-        c.resetBasePositionAndOrientation(self.phantom, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
-
     # -- grasp and cut ------------------------------------------------------------------------------
     def _build_arms(self) -> None:
         super()._build_arms()
@@ -288,9 +280,8 @@ class TissueScene(SurgicalScene):
             for jaw in self.arms[side]["jaws"]:
                 c.setCollisionFilterPair(self.arms[side]["body"], self.membrane, jaw, -1, 0)
 
-    def step_physics(self) -> None:
-        for _ in range(self.cfg.substeps):
-            self.client.stepSimulation()
+    def _update_objects(self) -> None:
+        # only the left grasper holds the lesion; the right instrument is the scissors
         self._update_grasp("left")
         self._update_cut()
         self._update_tears()

@@ -1,7 +1,9 @@
 """The flow-matching VLA policy as TensorDict modules.
 
 >>> from tdhd_rl.modules import make_policy
->>> policy = make_policy({"variant": "pi05", "num_samples": 2}, seed=0)   # doctest: +SKIP
+>>> from tdhd_rl.language import InstructionTokenizer
+>>> tokenizer = InstructionTokenizer(["move the left instrument to the needle midpoint"])
+>>> policy = make_policy({"variant": "pi05", "num_samples": 2}, tokenizer=tokenizer, seed=0)   # doctest: +SKIP
 >>> td = policy(env.reset())                    # ("vla_action", "samples") [K, H, A]  # doctest: +SKIP
 """
 from tdhd_rl.modules.action_expert import ActionExpert

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 
 from tdhd_rl import keys
-from tdhd_rl.envs.language import TOKENIZER, InstructionTokenizer
+from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer
@@ -67,15 +67,23 @@ def make_policy(
     pretrained_stem: nn.Module | None = None,
 ) -> FlowMatchingPolicy:
     """Build the policy. ``config`` may be a :class:`PolicyConfig` or a dict of its fields (a
-    Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization; the tokenizer
-    to the task suites' instructions. ``seed`` seeds the weights and the sampler's generator."""
+    Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization. ``tokenizer``
+    (required) is the vocabulary of the instructions the policy will read: it is part of the
+    policy (a checkpoint stores it; training builds it from the demonstrations' instructions),
+    so the policy never embeds ids from another vocabulary. For the task suites:
+    ``InstructionTokenizer(tdhd_rl.envs.tasks.instructions())``. ``seed`` seeds the weights and
+    the sampler's generator."""
     if config is None:
         config = PolicyConfig()
     elif not isinstance(config, PolicyConfig):
         config = PolicyConfig(**{k: v for k, v in dict(config).items() if k != "_target_"})
     if seed is not None:
         torch.manual_seed(seed)  # weight initialization only; sampling uses its own generator
-    tokenizer = tokenizer or TOKENIZER
+    if not isinstance(tokenizer, InstructionTokenizer):
+        raise ValueError(
+            f"make_policy needs tokenizer=InstructionTokenizer(<the instructions it will read>), got {tokenizer!r}; "
+            "for the task suites: InstructionTokenizer(tdhd_rl.envs.tasks.instructions())."
+        )
     state_norm = Normalizer(config.state_dim, config.normalization, state_stats)
     action_norm = Normalizer(config.action_dim, config.normalization, action_stats)
     encoder = PrefixEncoder(config, tokenizer, state_norm, pretrained_stem=pretrained_stem)

@@ -7,7 +7,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from tdhd_rl import keys
-from tdhd_rl.envs.language import InstructionTokenizer
+from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import EncoderLayer, PrefixKV
 from tdhd_rl.modules.normalization import Normalizer

@@ -37,16 +37,15 @@ from tdhd_rl.envs.hardware.safety import (
     SafetyFilter,
     SafetyLimits,
 )
-from tdhd_rl.envs.language import INSTRUCTIONS, TOKENIZER
-from tdhd_rl.envs.scene import JAW_LIMIT, SceneConfig, shape_tcp_command
-from tdhd_rl.envs.surgical_env import SAFETY_FLAGS, task_specs
-from tdhd_rl.envs.tasks import TASKS
+from tdhd_rl.envs.platform import JAW_LIMIT, SceneConfig
+from tdhd_rl.envs.scene import shape_tcp_command
+from tdhd_rl.envs.tasks import SUITES, TASKS
+from tdhd_rl.envs.tasks.spec import SAFETY_FLAGS, task_specs
 
-__all__ = ["HARDWARE", "TCP_FLAGS", "HardwareConfig", "HardwareDualArmEnv"]
+__all__ = ["TCP_FLAGS", "HardwareConfig", "HardwareDualArmEnv"]
 
 log = logging.getLogger(__name__)
 
-HARDWARE = "hardware"  #: root of the diagnostics in the env output
 TCP_FLAGS = ("tcp_workspace", "tcp_velocity", "tcp_jaw")  #: the Cartesian command stage's clamps
 
 
@@ -133,7 +132,7 @@ class HardwareDualArmEnv(EnvBase):
         self.driver, self.cameras = driver, dict(cameras)
         self.task = TASKS[self.hw.task]
         self.stages = self.task.stages
-        self.instructions = [INSTRUCTIONS[self.task.suite][s] for s in self.stages]
+        self.instructions = [SUITES[self.task.suite].instructions[s] for s in self.stages]
         self.max_steps = int(self.hw.max_steps or self.task.max_steps)
         self.scene_cfg = SceneConfig(image_size=tuple(int(v) for v in self.hw.image_size), control_hz=self.hw.control_hz)
         self.kin = kinematics or ArmKinematics(config=self.scene_cfg)
@@ -160,7 +159,7 @@ class HardwareDualArmEnv(EnvBase):
         obs = specs["observation"]
         if self.hw.diagnostics:
             flag2 = lambda: Categorical(2, shape=(2,), dtype=torch.bool)
-            obs[HARDWARE] = Composite(
+            obs[keys.HARDWARE] = Composite(
                 applied_joints=Unbounded((12,)),
                 applied_instrument=Unbounded((4,)),
                 clamp=Composite({f: flag2() for f in (*TCP_FLAGS, *CLAMP_FLAGS)}),
@@ -300,7 +299,6 @@ class HardwareDualArmEnv(EnvBase):
             "tcp_pose": f32(tcp),
             "instrument": f32(instrument),
             "stage": torch.tensor(stage, dtype=torch.int64),
-            "instruction_tokens": torch.from_numpy(TOKENIZER.encode(text)),
         }
         if self.hw.diagnostics:
             now = self.clock()
@@ -326,7 +324,7 @@ class HardwareDualArmEnv(EnvBase):
             keys.RENDER: torch.tensor(True),
         }
         if self.hw.diagnostics:
-            out[HARDWARE] = hardware
+            out[keys.HARDWARE] = hardware
         return TensorDict(out, batch_size=[], device=self.device)
 
     # -- episode -------------------------------------------------------------------------------------

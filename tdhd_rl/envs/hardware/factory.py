@@ -17,36 +17,42 @@ BACKENDS = ("realman", "emulator", "sim")
 
 class SimTaskSuccess:
     """The task's success predicates read from the simulated scene (sim / emulator backends):
-    what an operator or a perception module reports on the robot."""
+    what an operator or a perception module reports on the robot.
 
-    def __init__(self, sim: SimArms, suite: str):
-        from tdhd_rl.envs.tasks import needle as needle_tasks
-        from tdhd_rl.envs.tasks import tissue as tissue_tasks
+    Args:
+        sim: the simulated arms (their scene is the suite's).
+        suite: the :class:`~tdhd_rl.envs.tasks.suite.Suite` (or its name in ``SUITES``).
+    """
 
+    def __init__(self, sim: SimArms, suite):
+        from tdhd_rl.envs.tasks import SUITES
+
+        if isinstance(suite, str):
+            if suite not in SUITES:
+                raise ValueError(f"SimTaskSuccess: unknown suite {suite!r}; choose one of {sorted(SUITES)}")
+            suite = SUITES[suite]
         self.sim = sim
-        self.tasks = tissue_tasks if suite == "tissue" else needle_tasks
-        self.frame = tissue_tasks.lesion_frame if suite == "tissue" else needle_tasks.needle_frame
+        self.suite = suite
         self.reference = None
 
     def reset(self) -> None:
         with self.sim.lock:
-            self.reference = self.frame(self.sim.scene)
+            self.reference = self.suite.frame(self.sim.scene)
 
     def __call__(self, env, state) -> dict:
         with self.sim.lock:
-            return {s: bool(self.tasks.stage_success(s, self.sim.scene, self.reference)) for s in env.stages}
+            return {s: bool(self.suite.stage_success(s, self.sim.scene, self.reference)) for s in env.stages}
 
 
 def _sim_arms(task: str, image_size, seed):
     """Simulated arms for ``task``, the reset hook that re-places the objects (and settles
     them, as the simulated env does), and the success predicates."""
-    from tdhd_rl.envs.scene import SceneConfig, SurgicalScene
+    from tdhd_rl.envs.platform import ARMS
     from tdhd_rl.envs.surgical_env import Randomization
-    from tdhd_rl.envs.tasks import TASKS
-    from tdhd_rl.envs.tissue_scene import TissueConfig, TissueScene
+    from tdhd_rl.envs.tasks import SUITES, TASKS
 
-    suite = TASKS[task].suite
-    scene = TissueScene(TissueConfig(image_size=image_size)) if suite == "tissue" else SurgicalScene(SceneConfig(image_size=image_size))
+    suite = SUITES[TASKS[task].suite]
+    scene = suite.make_scene(image_size=image_size)
     sim = SimArms(scene)
     success = SimTaskSuccess(sim, suite)
     rng = np.random.default_rng(seed)
@@ -55,16 +61,13 @@ def _sim_arms(task: str, image_size, seed):
 
     def place() -> None:
         with sim.lock:
+            # the suite's placement with this backend's own generator; unlike the simulated env
+            # it draws no expert style and no per-trial properties (the scene keeps its own)
             xy = rng.uniform(-r.phantom_xy, r.phantom_xy, 2)
-            if suite == "tissue":
-                scene.reset_tissue(lesion_xy=xy + rng.uniform(-r.lesion_xy, r.lesion_xy, 2),
-                                   lesion_yaw=float(np.pi / 2 + rng.uniform(-r.lesion_yaw, r.lesion_yaw)), phantom_xy=xy)
-            else:
-                scene.reset(needle_xy=xy + rng.uniform(-r.needle_xy, r.needle_xy, 2),
-                            needle_yaw=float(rng.uniform(-r.needle_yaw, r.needle_yaw)), phantom_xy=xy)
+            suite.place(scene, rng, r, phantom_xy=xy)
             for _ in range(10):
                 scene.step_physics()
-            for side in ("left", "right"):
+            for side in ARMS:
                 sim.hold(side)
         success.reset()
 

@@ -12,13 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from tdhd_rl.envs.geometry import quat_from_matrix
-from tdhd_rl.envs.scene import (
-    ARM_JOINTS,
-    ARMS,
-    ASSET,
-    SceneConfig,
-    SurgicalScene,
-)
+from tdhd_rl.envs.platform import ARMS, SceneConfig
+from tdhd_rl.envs.scene import ARM_JOINTS, ASSET, PlatformScene
 
 __all__ = ["ArmKinematics"]
 
@@ -74,7 +69,7 @@ class ArmKinematics:
             T[:3, :3] = _rpy_matrix((0.0, 0.0, yaw))
             T[:3, 3] = (x, 0.0, 0.0)
             self.bases[side] = T
-        self._ik_scene: SurgicalScene | None = None
+        self._ik_scene: PlatformScene | None = None
 
     @staticmethod
     def _parse_chain(urdf: Path, tcp_link: str) -> list[dict]:
@@ -124,16 +119,17 @@ class ArmKinematics:
         pos, R = self.fk(side, np.asarray(joints, dtype=float).reshape(6))
         return pos, quat_from_matrix(R)
 
-    def _scene(self) -> SurgicalScene:
-        """The private scene whose arms IK solves on (built on first use; never stepped)."""
+    def _scene(self) -> PlatformScene:
+        """The private scene whose arms IK solves on (built on first use; never stepped): the
+        bare platform, as IK reads the arms only."""
         if self._ik_scene is None:
-            self._ik_scene = SurgicalScene(SceneConfig(image_size=(8, 8), base_offset=self.cfg.base_offset))
+            self._ik_scene = PlatformScene(SceneConfig(image_size=(8, 8), base_offset=self.cfg.base_offset))
         return self._ik_scene
 
     def ik(self, side: str, joints: np.ndarray, pos, quat) -> np.ndarray:
         """Joint targets [rad] reaching the TCP pose (``pos`` [m], quaternion ``quat``),
         starting from ``joints`` (the measured configuration), with the simulated scene's own
-        solver (:meth:`SurgicalScene.solve_ik`), so the same command gives the same targets
+        solver (:meth:`PlatformScene.solve_ik`), so the same command gives the same targets
         as in simulation."""
         scene = self._scene()
         c, arm = scene.client, scene.arms[side]

@@ -48,7 +48,7 @@ from tdhd_rl.envs.hardware.driver import (
     DualArmDriver,
     RobotState,
 )
-from tdhd_rl.envs.scene import JAW_LIMIT
+from tdhd_rl.envs.platform import JAW_LIMIT
 
 __all__ = ["GRIPPER_MAX", "GRIPPER_MIN", "RealManDriver", "gripper_to_jaw", "jaw_to_gripper", "load_sdk"]
 

@@ -33,7 +33,7 @@ from tdhd_rl.envs.geometry import (
     tool_quat,
     tool_rotvec,
 )
-from tdhd_rl.envs.scene import JAW_LIMIT
+from tdhd_rl.envs.platform import JAW_LIMIT
 
 __all__ = ["KeyboardTeleop", "TeleopDevice", "TeleopPolicy", "record_episode"]
 

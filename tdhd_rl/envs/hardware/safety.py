@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tdhd_rl.envs.hardware.kinematics import ArmKinematics
-from tdhd_rl.envs.scene import ARMS, JAW_LIMIT
+from tdhd_rl.envs.platform import ARMS, JAW_LIMIT
 
 __all__ = ["CLAMP_FLAGS", "FilterResult", "NonFiniteCommand", "SafetyFilter", "SafetyLimits"]
 

@@ -17,13 +17,14 @@ from tdhd_rl.envs.hardware.driver import (
     DualArmDriver,
     RobotState,
 )
-from tdhd_rl.envs.scene import SceneConfig, SurgicalScene
+from tdhd_rl.envs.needle_scene import NeedleScene
+from tdhd_rl.envs.scene import PlatformScene
 
 __all__ = ["SimArms", "SimDriver"]
 
 
 class SimArms:
-    """Joint-level access to the arms of a :class:`~tdhd_rl.envs.scene.SurgicalScene`.
+    """Joint-level access to the arms of a :class:`~tdhd_rl.envs.scene.PlatformScene` (any suite's scene).
 
     Every call takes the same lock, so a physics thread, an emulator's socket threads and a
     driver can share one scene. ``step()`` advances one control period (``cfg.substeps``
@@ -34,8 +35,8 @@ class SimArms:
         clock: the host monotonic clock stamped on readings.
     """
 
-    def __init__(self, scene: SurgicalScene | None = None, *, clock: Callable[[], float] = time.monotonic):
-        self.scene = scene if scene is not None else SurgicalScene(SceneConfig())
+    def __init__(self, scene: PlatformScene | None = None, *, clock: Callable[[], float] = time.monotonic):
+        self.scene = scene if scene is not None else NeedleScene()
         self.clock = clock
         self.lock = threading.RLock()
         self.sim_time = 0.0  #: simulated seconds since construction (the "device" clock)
@@ -110,7 +111,7 @@ class SimDriver(DualArmDriver):
         self.stops = 0
 
     @property
-    def scene(self) -> SurgicalScene:
+    def scene(self) -> PlatformScene:
         return self.sim.scene
 
     @property

@@ -1,25 +1,22 @@
-"""Language instructions of the task suites and a word-level tokenizer over them."""
+"""A word-level tokenizer for language instructions.
+
+A policy's tokenizer is part of the policy: :func:`~tdhd_rl.modules.make_policy` takes it,
+training builds it from the demonstrations' instructions and a checkpoint stores its vocabulary,
+so the ids a policy embeds are always its own. The instructions themselves belong to the task
+suites (:data:`tdhd_rl.envs.tasks.SUITES`); an env publishes the text only.
+
+>>> from tdhd_rl.language import InstructionTokenizer
+>>> tok = InstructionTokenizer(["move the left instrument", "lift it"], length=6)
+>>> tok.words, tok.encode("lift the left scalpel").tolist()
+(['instrument', 'it', 'left', 'lift', 'move', 'the'], [5, 7, 4, 1, 0, 0])
+"""
 from __future__ import annotations
 
 import re
 
 import numpy as np
 
-__all__ = ["INSTRUCTIONS", "InstructionTokenizer", "TOKENIZER"]
-
-#: The instruction of every stage, by suite and stage.
-INSTRUCTIONS = {
-    "needle": {
-        "reach": "move the left instrument to the needle midpoint",
-        "pick": "grasp the needle with the left instrument and lift it",
-        "regrasp": "hand the needle over to the right instrument",
-    },
-    "tissue": {
-        "reach": "move the left instrument to the lesion",
-        "lift": "grasp the lesion with the left instrument and lift it",
-        "resection": "cut the lesion free with the scissors while holding it up",
-    },
-}
+__all__ = ["InstructionTokenizer"]
 
 
 class InstructionTokenizer:
@@ -49,6 +46,3 @@ class InstructionTokenizer:
                 raise ValueError(f"instruction {text!r} has words outside the tokenizer's vocabulary: {unknown}.")
         ids = [self.vocab.get(w, self.UNK) for w in words][: self.length]
         return np.array(ids + [self.PAD] * (self.length - len(ids)), dtype=np.int64)
-
-
-TOKENIZER = InstructionTokenizer([t for suite in INSTRUCTIONS.values() for t in suite.values()])

@@ -1,0 +1,126 @@
+"""A task suite as one object: :class:`Suite`.
+
+A suite (needle, tissue) is everything the envs know about one family of subtasks: its stages
+in order and the instruction of each, its task envs (:class:`~tdhd_rl.envs.tasks.spec.TaskSpec`),
+the scene it runs in, how an episode places its objects, the object frame its success predicates
+read, the predicates, the privileged state its expert reads beside the platform's, the
+disturbances that act on its objects only, and the scripted expert. The simulated env
+(:class:`~tdhd_rl.envs.SurgicalEnv`), the hardware env's simulated backend and the experts ask
+the suite object; nothing outside a suite's own file branches on its name. Each suite lives in
+``tdhd_rl/envs/tasks/<suite>.py`` and is registered in :data:`tdhd_rl.envs.tasks.SUITES`.
+
+No simulator is imported here, nor by a suite module at import time (its scene is built by
+:meth:`Suite.make_scene`, which imports it).
+
+>>> from tdhd_rl.envs.tasks import SUITES
+>>> needle = SUITES["needle"]
+>>> needle.stages, needle.instructions["reach"]
+(('reach', 'pick', 'regrasp'), 'move the left instrument to the needle midpoint')
+>>> needle.subtask("pick").setup_stages
+('reach',)
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from tdhd_rl.envs.tasks.spec import TaskSpec
+
+__all__ = ["Suite"]
+
+
+class Suite:
+    """One task suite. Subclasses implement the simulation hooks below; the constructor takes
+    the suite's facts and checks they fit together.
+
+    Keyword Args:
+        name (str): the suite's name (the key in :data:`~tdhd_rl.envs.tasks.SUITES`).
+        instructions (Mapping[str, str]): the language instruction of every stage, in stage
+            order: the suite's stages are its keys.
+        tasks (tuple[TaskSpec, ...]): the suite's task envs: one subtask ``<name>_<stage>`` per
+            stage (the env's reset runs the predecessors' subtasks to set one up) and usually
+            the whole suite ``<name>``.
+        style (tuple[str, ...]): names of the three entries of ``("privileged", "style")``,
+            the per-episode parameters the env draws for the expert.
+    """
+
+    def __init__(self, *, name: str, instructions: Mapping[str, str], tasks: tuple[TaskSpec, ...], style: tuple[str, ...]):
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ValueError(f"Suite: name must be an identifier, got {name!r}.")
+        if not instructions or not all(isinstance(t, str) and t for t in instructions.values()):
+            raise ValueError(f"Suite {name!r}: every stage needs a non-empty instruction, got {dict(instructions)!r}.")
+        self.name = name
+        #: the stages in order; ("privileged", "stage_id") is the index in it
+        self.stages: tuple[str, ...] = tuple(instructions)
+        #: the instruction of every stage (the only copy)
+        self.instructions: dict[str, str] = dict(instructions)
+        self.tasks: dict[str, TaskSpec] = {}
+        for task in tasks:
+            if task.suite != name:
+                raise ValueError(f"Suite {name!r}: task {task.name!r} belongs to suite {task.suite!r}.")
+            unknown = [s for s in (*task.stages, *task.setup_stages) if s not in self.stages]
+            if unknown:
+                raise ValueError(f"Suite {name!r}: task {task.name!r} names stages {unknown} outside {self.stages}.")
+            self.tasks[task.name] = task
+        missing = [f"{name}_{s}" for s in self.stages if f"{name}_{s}" not in self.tasks]
+        if missing:
+            raise ValueError(f"Suite {name!r}: no subtask {missing} (a reset sets a stage up with its predecessors' subtasks).")
+        if len(style) != 3:
+            raise ValueError(f"Suite {name!r}: style names the three entries of the privileged style, got {style!r}.")
+        self.style = tuple(style)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, stages={self.stages})"
+
+    def subtask(self, stage: str) -> TaskSpec:
+        """The task env that runs ``stage`` alone (``<suite>_<stage>``)."""
+        if stage not in self.stages:
+            raise ValueError(f"suite {self.name!r} has no stage {stage!r}; its stages are {self.stages}.")
+        return self.tasks[f"{self.name}_{stage}"]
+
+    # -- simulation hooks ---------------------------------------------------------------------------
+    def make_scene(self, *, image_size: tuple[int, int]):
+        """A fresh scene of this suite (a :class:`~tdhd_rl.envs.scene.PlatformScene` with the
+        suite's objects) rendering ``image_size`` views."""
+        raise NotImplementedError
+
+    def sample_trial(self, rng: np.random.Generator, style: np.ndarray, randomization, disturbances) -> dict:
+        """Per-trial draws of the simulated env beyond the shared style, made after the pad's
+        offset and before :meth:`place`: may redraw entries of ``style`` (in place) and returns
+        keyword arguments for :meth:`place`. None by default."""
+        return {}
+
+    def place(self, scene, rng: np.random.Generator, randomization, *, phantom_xy: np.ndarray, **trial) -> None:
+        """Reset ``scene`` with the pad at ``phantom_xy`` and the suite's objects placed at
+        poses drawn from ``rng`` within ``randomization``
+        (:class:`~tdhd_rl.envs.surgical_env.Randomization`). ``trial``: what
+        :meth:`sample_trial` returned (the hardware env's simulated backend passes none)."""
+        raise NotImplementedError
+
+    def frame(self, scene) -> dict:
+        """The manipulated object's frame now (the success predicates' ``reference`` is this
+        frame at the episode's start)."""
+        raise NotImplementedError
+
+    def stage_success(self, stage: str, scene, reference: dict) -> bool:
+        """The paper's success predicate of ``stage`` now."""
+        raise NotImplementedError
+
+    def privileged(self, scene, *, grasp_t: tuple[float, float]) -> dict[str, np.ndarray]:
+        """The suite's entries of ``("privileged", ...)`` beside the platform's (its objects'
+        state, the grasp points its expert goes to). ``grasp_t``: the episode's draws of the
+        grasp offsets along the object."""
+        raise NotImplementedError
+
+    def set_disturbances(self, scene, disturbances) -> None:
+        """Configure the disturbances the suite's scene applies by itself (off while the
+        expert sets a subtask up). None by default."""
+
+    def disturb_grasp(self, scene, side: str, rng: np.random.Generator, disturbances) -> None:
+        """A per-step disturbance of what ``side`` holds, drawn from the env's ``rng`` (once the
+        arm's command is set, before the physics step). None by default."""
+
+    def expert_action(self, priv: dict, stage: str) -> np.ndarray:
+        """The scripted expert's 14-D action for ``stage`` from the privileged state."""
+        raise NotImplementedError
