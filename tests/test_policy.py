@@ -282,7 +282,7 @@ def test_the_suites_tokenizer_keeps_its_vocabulary():
 
 def test_make_policy_needs_a_tokenizer():
     with pytest.raises(ValueError, match="tokenizer=InstructionTokenizer"):
-        make_policy(TINY, tokenizer=TOKENIZER, seed=0)
+        make_policy(TINY, seed=0)
 
 
 def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
