@@ -123,6 +123,21 @@ EXEC_DIVERGENCE = (EXEC, "divergence")  #: float [*B, H]: the divergence the str
 EXEC_TRACE = (EXEC, "trace")  #: per-step trace [*B, H, ...]: action, reward, valid, success
 
 
+# -- policy internals and training data ------------------------------------------------------
+#: root of what the policy computes for itself: the prefix encoder writes it, the sampler (and
+#: FlowMatchingLoss) read it, and FlowMatchingPolicy drops it from its output, so none of it
+#: rides through env.step, the collectors' batches or a replay buffer.
+POLICY = "policy"
+KV_CACHE = (POLICY, "prefix_kv")  #: [*B, L, 2, heads, T_p, head_dim]: keys and values of every layer
+PREFIX_MASK = (POLICY, "prefix_mask")  #: [*B, T_p] bool: valid prefix tokens
+NORM_STATE = (POLICY, "state")  #: [*B, state_dim]: normalized proprioception
+POLICY_INTERNALS = (KV_CACHE, PREFIX_MASK, NORM_STATE)  #: what FlowMatchingPolicy drops from its output
+#: int64 [*B]: a training sample's index into ``EpisodeDataset.instructions`` (its text is
+#: attached at sampling time)
+INSTRUCTION_ID = (POLICY, "instruction_id")
+__all__ += ["INSTRUCTION_ID", "KV_CACHE", "NORM_STATE", "POLICY", "POLICY_INTERNALS", "PREFIX_MASK"]
+
+
 def camera_key(camera: str) -> tuple[str, str, str]:
     """The RGB image key of ``camera``: ``("observation", "image", camera)``."""
     return (*IMAGE_KEY, camera)

@@ -367,3 +367,21 @@ def test_hold_steps_model_inference_latency():
     torch.testing.assert_close(trace[1, :3], first[1, 5].expand(3, 14))
     with pytest.raises(ValueError, match="hold_steps must be >= 0, got -1"):
         ChunkExecutor(horizon=H, hold_steps=-1)
+
+
+def test_last_command_is_a_buffer_that_moves_with_the_env():
+    base = mock(batch_size=[2], max_steps=1000)
+    executor = ChunkExecutor(horizon=H, hold_steps=2)
+    env = TransformedEnv(base, executor)
+    td = env.reset()
+    td[keys.CHUNK], td[keys.EXEC_LEN] = random_chunk([2], seed=1, scale=0.2), torch.tensor([3, 5])
+    env.step(td)
+    # registered buffers (episode state, so not in the state_dict), not plain attributes
+    assert {"_last_action", "_has_last"} <= set(dict(executor.named_buffers()))
+    assert "_last_action" not in executor.state_dict()
+    last = executor._last_action.clone()
+    executor.to(torch.float64)  # what env.to(device) does to a buffer, on a CPU-only machine
+    assert executor._last_action.dtype == torch.float64 and executor._has_last.dtype == torch.bool
+    torch.testing.assert_close(executor._last_action, last.double())
+    executor.to("meta")
+    assert executor._last_action.device.type == "meta" and executor._has_last.device.type == "meta"

@@ -65,9 +65,11 @@ def test_deterministic_given_the_noise(variant):
 @pytest.mark.parametrize("num_samples", [1, 2, 4])
 def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
     policy = make_policy({**TINY, "num_samples": num_samples}, seed=0)
+    calls = []
+    policy.encoder.register_forward_hook(lambda module, args, out: calls.append(1))
     for i in range(3):
         policy(observations())
-        assert policy.encoder.calls == i + 1
+        assert len(calls) == i + 1
 
 
 def test_trajectories_differ_only_through_their_noise():

@@ -123,6 +123,23 @@ def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
     assert not (tmp_path / "x").exists()
 
 
+def test_truncated_episode_is_named_with_what_to_do(data_dir, tmp_path):
+    import re
+    import shutil
+
+    from tdhd_rl.data import CorruptEpisodeError
+
+    copy = tmp_path / "demos"
+    shutil.copytree(data_dir, copy)
+    bad = copy / "needle_pick" / "episode_1.hdf5"
+    bad.write_bytes(bad.read_bytes()[:4096])  # a copy cut short
+    with pytest.raises(CorruptEpisodeError) as err:
+        Trainer(cfg(copy, tmp_path / "out"))
+    message = str(err.value)
+    assert str(bad) in message and "truncated" in message
+    assert "tdhd_rl.collect" in message and re.search(r"move it out|delete it", message)
+
+
 def test_missing_data_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="needle_reach"):
         Trainer(cfg(tmp_path / "nowhere", tmp_path / "out"))

@@ -17,19 +17,16 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs.transforms import ActionChunkTransform
 
 from tdhd_rl import keys
-from tdhd_rl.data.hdf5 import read_episode
+from tdhd_rl.data.hdf5 import episode_split, read_episode
 
-__all__ = ["INSTRUCTION_ID", "EpisodeDataset", "episode_files"]
+__all__ = ["EpisodeDataset", "episode_files"]
 
-INSTRUCTION_ID = ("policy", "instruction_id")  #: int64 index into ``EpisodeDataset.instructions``
 _KEEP = [*(keys.camera_key(c) for c in keys.CAMERAS), keys.STATE, keys.CHUNK, keys.ACTION_IS_PAD]
 
 
 def episode_files(root, tasks, split: str | None) -> list[Path]:
     """The episode files of ``tasks`` under ``root`` (a folder, or a list of folders whose
     episodes are pooled) whose split attribute is ``split`` (all if None)."""
-    import h5py
-
     if not isinstance(root, (str, Path)):
         roots = list(root)
         if not roots:
@@ -44,9 +41,8 @@ def episode_files(root, tasks, split: str | None) -> list[Path]:
             if split is None:
                 files.append(path)
                 continue
-            with h5py.File(path, "r") as f:
-                if f.attrs.get("split") == split:
-                    files.append(path)
+            if episode_split(path) == split:
+                files.append(path)
     return files
 
 
@@ -91,7 +87,7 @@ class EpisodeDataset:
                 if text not in self.instructions:
                     self.instructions.append(text)
                 ids.append(self.instructions.index(text))
-            sample[INSTRUCTION_ID] = torch.tensor(ids, dtype=torch.int64)
+            sample[keys.INSTRUCTION_ID] = torch.tensor(ids, dtype=torch.int64)
             parts.append(sample[::stride])
         data = torch.cat(parts, 0)
         self.size = data.shape[0]
@@ -120,7 +116,7 @@ class EpisodeDataset:
 
     def with_text(self, batch: TensorDict) -> TensorDict:
         """Attach the instruction strings the policy reads to a sampled batch."""
-        ids = batch.get(INSTRUCTION_ID).reshape(-1).tolist()
+        ids = batch.get(keys.INSTRUCTION_ID).reshape(-1).tolist()
         batch.set(keys.INSTRUCTION, NonTensorStack(*[self.instructions[i] for i in ids]).reshape(batch.batch_size))
         return batch
 

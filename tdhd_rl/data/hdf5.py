@@ -22,8 +22,6 @@ attrs: sim, task, suite, seed, split, episode, fps, instruction, stages, format
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import h5py
@@ -32,14 +30,27 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 
 from tdhd_rl import keys
+from tdhd_rl._io import atomic_path
 
-__all__ = ["FORMAT", "CorruptEpisodeError", "episode_from_rollout", "read_episode", "write_episode", "is_complete"]
+__all__ = ["FORMAT", "CorruptEpisodeError", "episode_from_rollout", "episode_split", "read_episode", "write_episode", "is_complete"]
 
 FORMAT = "tdhd_rl.episode/1"
 
 
 class CorruptEpisodeError(ValueError):
-    """An episode file that cannot be read (truncated, corrupt, or not this format)."""
+    """An episode file that cannot be read (truncated, corrupt, or not this format).
+
+    Its message names the file, says what is wrong and how to go on: re-collect it (a
+    collection resumes and re-records the episodes whose file is missing or unreadable) or move
+    it out of the folder to train without it."""
+
+    @classmethod
+    def of(cls, path: Path, problem: str) -> CorruptEpisodeError:
+        return cls(
+            f"{path}: {problem}. Delete it and re-run the collection that wrote it (python -m tdhd_rl.collect "
+            f"with the same out_dir re-records missing and unreadable episodes), or move it out of "
+            f"{path.parent} to go on without it."
+        )
 
 
 def _qpos(joint_pos: np.ndarray, instrument: np.ndarray) -> np.ndarray:
@@ -78,36 +89,28 @@ def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 
     """Write one episode atomically: a temporary file in the same folder, then a rename, so a
     crash never leaves a partial file under the final name."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            T = len(episode["action"])
-            images = f.create_group("observations/images")
-            for cam, frames in episode["images"].items():
-                images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=4)
-            obs = f["observations"]
-            obs.create_dataset("depth/exterior", data=episode["depth"], chunks=(1, *episode["depth"].shape[1:]), compression="gzip", compression_opts=4)
-            for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
-                obs.create_dataset(name, data=episode[name])
-            f.create_dataset("action", data=episode["action"])
-            if episode.get("applied_action") is not None:
-                f.create_dataset("applied_action", data=episode["applied_action"])
-            stamps = episode.get("timestamps")
-            f.create_dataset("timestamps", data=np.arange(T, dtype=np.float64) / fps if stamps is None else np.asarray(stamps, dtype=np.float64))
-            for name, data in (episode.get("extras") or {}).items():  # e.g. the hardware env's diagnostics
-                f.create_dataset(name, data=np.asarray(data))
-            for stage, flags in episode["success"].items():
-                f.create_dataset(f"success/{stage}", data=flags)
-            f.create_dataset("language_instruction", data=episode["language_instruction"], dtype=h5py.string_dtype("utf-8"))
-            for k, v in {"sim": True, **attrs, "fps": fps, "format": FORMAT}.items():
-                f.attrs[k] = v
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    # ".<stem>.*.tmp": the strays a resumed collection removes (tdhd_rl.collect.plan)
+    with atomic_path(path, prefix=f".{path.stem}.", suffix=".tmp") as tmp, h5py.File(tmp, "w") as f:
+        T = len(episode["action"])
+        images = f.create_group("observations/images")
+        for cam, frames in episode["images"].items():
+            images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=4)
+        obs = f["observations"]
+        obs.create_dataset("depth/exterior", data=episode["depth"], chunks=(1, *episode["depth"].shape[1:]), compression="gzip", compression_opts=4)
+        for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
+            obs.create_dataset(name, data=episode[name])
+        f.create_dataset("action", data=episode["action"])
+        if episode.get("applied_action") is not None:
+            f.create_dataset("applied_action", data=episode["applied_action"])
+        stamps = episode.get("timestamps")
+        f.create_dataset("timestamps", data=np.arange(T, dtype=np.float64) / fps if stamps is None else np.asarray(stamps, dtype=np.float64))
+        for name, data in (episode.get("extras") or {}).items():  # e.g. the hardware env's diagnostics
+            f.create_dataset(name, data=np.asarray(data))
+        for stage, flags in episode["success"].items():
+            f.create_dataset(f"success/{stage}", data=flags)
+        f.create_dataset("language_instruction", data=episode["language_instruction"], dtype=h5py.string_dtype("utf-8"))
+        for k, v in {"sim": True, **attrs, "fps": fps, "format": FORMAT}.items():
+            f.attrs[k] = v
     return path
 
 
@@ -128,7 +131,7 @@ def read_episode(path: str | Path) -> TensorDict:
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format") != FORMAT:
-                raise CorruptEpisodeError(f"{path}: not a tdhd_rl episode (format {f.attrs.get('format')!r}).")
+                raise CorruptEpisodeError.of(path, f"not a tdhd_rl episode (format {f.attrs.get('format')!r})")
             obs = f["observations"]
             T = f["action"].shape[0]
             td = TensorDict(batch_size=[T])
@@ -152,6 +155,18 @@ def read_episode(path: str | Path) -> TensorDict:
     except CorruptEpisodeError:
         raise
     except (OSError, KeyError, ValueError) as err:
-        raise CorruptEpisodeError(f"{path}: corrupt or truncated episode file ({err}).") from None
+        raise CorruptEpisodeError.of(path, f"corrupt or truncated episode file ({err})") from None
     td.set_non_tensor("meta", meta)
     return td
+
+
+def episode_split(path: str | Path) -> str | None:
+    """The ``split`` attribute of an episode file ("train", "test"). Raises
+    :class:`CorruptEpisodeError` naming the file when it cannot be opened."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            split = f.attrs.get("split")
+    except OSError as err:
+        raise CorruptEpisodeError.of(path, f"corrupt or truncated episode file ({err})") from None
+    return split.decode() if isinstance(split, bytes) else split

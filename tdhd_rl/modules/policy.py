@@ -1,8 +1,6 @@
 """The full flow-matching VLA policy, its training loss, and checkpoints."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
@@ -15,8 +13,10 @@ from tdhd_rl.envs.language import TOKENIZER, InstructionTokenizer
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer
-from tdhd_rl.modules.prefix_encoder import KV_CACHE, NORM_STATE, PREFIX_MASK, PrefixEncoder
+from tdhd_rl.modules.prefix_encoder import PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler
+from tdhd_rl._io import atomic_path
+from tdhd_rl._validation import check_int
 
 __all__ = ["PADDING_MODES", "FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
 
@@ -26,12 +26,21 @@ class FlowMatchingPolicy(TensorDictSequential):
     canonical VLA layout in, ``("vla_action", "samples")`` ``[*B, K, H, A]`` (normalized) out.
 
     Put a horizon strategy after it (``TDHDTransform``, ``FixedHorizon``) and then
-    :class:`UnnormalizeChunk`, or the strategy + executor in the env stack. The chunk is
-    unnormalized only after the strategy has measured the divergence.
+    :class:`UnnormalizeChunk`, or the strategy + executor in the env stack: both are built by
+    :mod:`tdhd_rl.transforms.execution_stack`, which also sets the number of samples K the
+    strategy needs (:meth:`set_num_samples`). The chunk is unnormalized only after the strategy
+    has measured the divergence.
+
+    Its output holds the input's entries plus the sampler's (``("vla_action", "samples")``,
+    ``("vla_action", "noise")``, ``("vla_action", "chunk")``): the encoder's intermediates
+    (``keys.POLICY_INTERNALS``: the prefix KV cache, ~190 KB per env and chunk for the shipped
+    policy, its mask and the normalized state) are dropped (``selected_out_keys``), so they do
+    not ride through ``env.step``, a collector's batches or a replay buffer.
+    :class:`FlowMatchingLoss` calls the encoder and the expert directly.
     """
 
     def __init__(self, config: PolicyConfig, encoder: PrefixEncoder, sampler: FlowMatchingSampler, action_normalizer: Normalizer):
-        super().__init__(encoder, sampler)
+        super().__init__(encoder, sampler, selected_out_keys=list(sampler.out_keys))
         self.config = config
         self.action_normalizer = action_normalizer
         #: which action dims are predicted relative to the state (``config.delta_action_dims``)
@@ -48,6 +57,27 @@ class FlowMatchingPolicy(TensorDictSequential):
     @property
     def tokenizer(self) -> InstructionTokenizer:
         return self.encoder.tokenizer
+
+    @property
+    def horizon(self) -> int:
+        """Chunk length H (``config.horizon``)."""
+        return self.config.horizon
+
+    @property
+    def num_samples(self) -> int:
+        """K: trajectories sampled per chunk."""
+        return self.sampler.num_samples
+
+    def set_num_samples(self, num_samples: int) -> FlowMatchingPolicy:
+        """Sample ``num_samples`` trajectories per chunk from now on; returns the policy.
+
+        The one way a horizon strategy tells the policy what it needs:
+        ``policy.set_num_samples(strategy.num_samples)`` (K = 2 for TDHD, 1 for the cheap
+        fixed-horizon baseline). :func:`~tdhd_rl.transforms.execution_stack` and
+        :func:`~tdhd_rl.transforms.gated_policy` call it. The checkpoint's ``config.num_samples``
+        is only the default."""
+        self.sampler.num_samples = check_int("num_samples", num_samples, minimum=1)
+        return self
 
     def unnormalizer(self, **kwargs):
         """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with this policy's action statistics
@@ -140,8 +170,8 @@ class FlowMatchingLoss(nn.Module):
         a, b = policy.config.time_beta
         tau = (u ** (1.0 / a) if b == 1.0 else self.time_dist.sample((n, 1))).to(target) * 0.999 + 0.001
         x_tau = tau[..., None, None] * noise + (1 - tau[..., None, None]) * target
-        kv = td.get(KV_CACHE)
-        v = policy.sampler.expert(x_tau, tau, kv, td.get(PREFIX_MASK), td.get(NORM_STATE))
+        kv = td.get(keys.KV_CACHE)
+        v = policy.sampler.expert(x_tau, tau, kv, td.get(keys.PREFIX_MASK), td.get(keys.NORM_STATE))
         err = (v - (noise - target)).pow(2).mean(-1).squeeze(1)  # [B, H]
         loss = (err * valid).sum() / valid.sum().clamp_min(1)
         return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
@@ -154,7 +184,6 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
     The file holds tensors, numbers, strings, lists and dicts only, so :func:`load_policy` reads
     it with ``torch.load(weights_only=True)``: no arbitrary pickle on load."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": "tdhd_rl.policy/1",
         "config": policy.config.to_dict(),
@@ -164,9 +193,8 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
         "state_dict": policy.state_dict(),
         "extra": extra or {},
     }
-    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".tmp") as f:
-        torch.save(payload, f)
-    os.replace(f.name, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

@@ -12,11 +12,7 @@ from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import EncoderLayer, PrefixKV
 from tdhd_rl.modules.normalization import Normalizer
 
-__all__ = ["KV_CACHE", "PREFIX_MASK", "NORM_STATE", "ConvStem", "SpatialSoftmax", "PrefixEncoder", "instruction_texts"]
-
-KV_CACHE = ("policy", "prefix_kv")  #: [*B, L, 2, heads, T_p, head_dim]: keys and values of every layer
-PREFIX_MASK = ("policy", "prefix_mask")  #: [*B, T_p] bool: valid prefix tokens
-NORM_STATE = ("policy", "state")  #: [*B, state_dim]: normalized proprioception
+__all__ = ["ConvStem", "SpatialSoftmax", "PrefixEncoder", "instruction_texts"]
 
 
 class SpatialSoftmax(nn.Module):
@@ -111,7 +107,7 @@ class PrefixEncoder(TensorDictModuleBase):
         self.tokenizer = tokenizer
         self.state_normalizer = state_normalizer
         self.in_keys = [keys.camera_key(c) for c in cfg.cameras] + [keys.INSTRUCTION, keys.STATE]
-        self.out_keys = [KV_CACHE, PREFIX_MASK, NORM_STATE]
+        self.out_keys = [keys.KV_CACHE, keys.PREFIX_MASK, keys.NORM_STATE]
         self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view, cfg.keypoints_per_view)
         self.image_tokens = cfg.tokens_per_view + cfg.keypoints_per_view  #: per view
         self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), self.image_tokens, cfg.width))
@@ -128,7 +124,6 @@ class PrefixEncoder(TensorDictModuleBase):
             EncoderLayer(cfg.width, cfg.heads, cfg.head_dim, cfg.mlp_ratio) for _ in range(cfg.depth - 1)
         )
         self.last_kv = PrefixKV(cfg.width, cfg.heads, cfg.head_dim)
-        self.calls = 0  #: forward passes so far (the tests count them)
 
     @property
     def num_prefix_tokens(self) -> int:
@@ -156,7 +151,6 @@ class PrefixEncoder(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
-        self.calls += 1
         batch_shape = tensordict.batch_size
         state = tensordict.get(keys.STATE).reshape(-1, cfg.state_dim).float()
         n = state.shape[0]
@@ -181,7 +175,7 @@ class PrefixEncoder(TensorDictModuleBase):
             cache.append(torch.stack([k, v], dim=1))
         cache.append(torch.stack(self.last_kv(x), dim=1))
         kv = torch.stack(cache, dim=1)  # [N, L, 2, heads, T_p, d]
-        tensordict.set(KV_CACHE, kv.reshape(*batch_shape, *kv.shape[1:]))
-        tensordict.set(PREFIX_MASK, mask.reshape(*batch_shape, mask.shape[-1]))
-        tensordict.set(NORM_STATE, norm_state.reshape(*batch_shape, cfg.state_dim))
+        tensordict.set(keys.KV_CACHE, kv.reshape(*batch_shape, *kv.shape[1:]))
+        tensordict.set(keys.PREFIX_MASK, mask.reshape(*batch_shape, mask.shape[-1]))
+        tensordict.set(keys.NORM_STATE, norm_state.reshape(*batch_shape, cfg.state_dim))
         return tensordict

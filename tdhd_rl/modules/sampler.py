@@ -7,7 +7,6 @@ from tensordict.nn import TensorDictModuleBase
 
 from tdhd_rl import keys
 from tdhd_rl.modules.action_expert import ActionExpert
-from tdhd_rl.modules.prefix_encoder import KV_CACHE, NORM_STATE, PREFIX_MASK
 
 __all__ = ["FlowMatchingSampler", "euler_integrate"]
 
@@ -43,7 +42,7 @@ class FlowMatchingSampler(TensorDictModuleBase):
         self.expert = expert
         self.num_samples, self.eps, self.num_steps = num_samples, float(eps), num_steps
         self.generator = generator
-        self.in_keys = [KV_CACHE, PREFIX_MASK, NORM_STATE]
+        self.in_keys = [keys.KV_CACHE, keys.PREFIX_MASK, keys.NORM_STATE]
         self.out_keys = [keys.SAMPLES, keys.NOISE, keys.CHUNK]
 
     def __getstate__(self):
@@ -75,10 +74,10 @@ class FlowMatchingSampler(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
-        kv = tensordict.get(KV_CACHE)
+        kv = tensordict.get(keys.KV_CACHE)
         kv = kv.reshape(-1, *kv.shape[-5:])
-        mask = tensordict.get(PREFIX_MASK).reshape(kv.shape[0], -1)
-        state = tensordict.get(NORM_STATE).reshape(kv.shape[0], -1)
+        mask = tensordict.get(keys.PREFIX_MASK).reshape(kv.shape[0], -1)
+        state = tensordict.get(keys.NORM_STATE).reshape(kv.shape[0], -1)
         noise = tensordict.get(keys.NOISE_IN, None)
         if noise is None:
             noise = self.draw_noise(kv.shape[0], kv.device, kv.dtype)

@@ -87,8 +87,10 @@ class ChunkExecutor(Transform):
         super().__init__()
         self.horizon = horizon
         self.hold_steps = hold_steps
-        self._last_action: torch.Tensor | None = None  # per env: the last command sent
-        self._has_last: torch.Tensor | None = None
+        # per env: the last command sent and whether there is one, as buffers so that
+        # env.to(device) moves them (non-persistent: episode state, not a setting)
+        self.register_buffer("_last_action", None, persistent=False)
+        self.register_buffer("_has_last", None, persistent=False)
         self._sequence: torch.Tensor | None = None  # the actions of the chunk being executed
         self.trace = bool(trace)
         self._success_keys = None if success_keys is None else list(success_keys)
