@@ -45,13 +45,13 @@ test-slow: $(STAMP)
 
 demo: $(STAMP)
 	rm -rf runs/demo
-	$(BIN)/python -m tdhd_rl.evaluate --multirun checkpoint=$(DEMO_CKPT) strategy=fixed_smax,$(DEMO_STRATEGY) \
+	$(BIN)/python -m tdhd_rl.evaluate --multirun checkpoint=$(DEMO_CKPT) strategy=fixed,$(DEMO_STRATEGY) \
 		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
 	$(BIN)/python -m tdhd_rl.summarize runs/demo --out runs/demo/tables.md --plot runs/demo/sweep.png
 
 demo-tissue: $(STAMP)
 	rm -rf runs/demo_tissue
-	$(BIN)/python -m tdhd_rl.evaluate --multirun env=tissue checkpoint=$(TISSUE_CKPT) strategy=fixed_smax,$(TISSUE_STRATEGY) \
+	$(BIN)/python -m tdhd_rl.evaluate --multirun env=tissue checkpoint=$(TISSUE_CKPT) strategy=fixed,$(TISSUE_STRATEGY) \
 		episodes=$(DEMO_EPISODES) hydra.sweep.dir=runs/demo_tissue hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
 	$(BIN)/python -m tdhd_rl.summarize runs/demo_tissue --out runs/demo_tissue/tables.md --plot runs/demo_tissue/sweep.png
 
@@ -80,8 +80,9 @@ reproduce-needle: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(REPRO)/needle/pi0/policy.pt data_dir=$(REPRO)/needle/data \
 		out=$(REPRO)/needle/conf/strategy/tdhd_calibrated.yaml
 	$(BIN)/python -m tdhd_rl.evaluate +experiment=ablation checkpoint=$(REPRO)/needle/pi0/policy.pt \
-		'hydra.searchpath=[file://$(abspath $(REPRO))/needle/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
-		hydra.sweep.dir=$(REPRO)/needle/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+		hydra.sweep.dir=$(REPRO)/needle/eval/fixed hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+	$(BIN)/python -m tdhd_rl.evaluate checkpoint=$(REPRO)/needle/pi0/policy.pt \
+		'hydra.searchpath=[file://$(abspath $(REPRO))/needle/conf]' strategy=tdhd_calibrated hydra.run.dir=$(REPRO)/needle/eval/tdhd threads=1
 	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/needle/eval --out $(REPRO)/needle/tables.md --plot $(REPRO)/needle/sweep.png
 
 reproduce-tissue: $(STAMP)
@@ -90,8 +91,9 @@ reproduce-tissue: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(REPRO)/tissue/pi0/policy.pt data_dir=$(REPRO)/tissue/data \
 		out=$(REPRO)/tissue/conf/strategy/tdhd_calibrated.yaml
 	$(BIN)/python -m tdhd_rl.evaluate +experiment=tissue_ablation checkpoint=$(REPRO)/tissue/pi0/policy.pt \
-		'hydra.searchpath=[file://$(abspath $(REPRO))/tissue/conf]' strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_calibrated \
-		hydra.sweep.dir=$(REPRO)/tissue/eval hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+		hydra.sweep.dir=$(REPRO)/tissue/eval/fixed hydra/launcher=joblib hydra.launcher.n_jobs=2 threads=1
+	$(BIN)/python -m tdhd_rl.evaluate env=tissue checkpoint=$(REPRO)/tissue/pi0/policy.pt \
+		'hydra.searchpath=[file://$(abspath $(REPRO))/tissue/conf]' strategy=tdhd_calibrated hydra.run.dir=$(REPRO)/tissue/eval/tdhd threads=1
 	$(BIN)/python -m tdhd_rl.summarize $(REPRO)/tissue/eval --out $(REPRO)/tissue/tables.md --plot $(REPRO)/tissue/sweep.png
 
 clean:

@@ -14,7 +14,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import yaml
 from tqdm import tqdm
 
 from tdhd_rl import keys
+from tdhd_rl._io import write_text_atomic
 from tdhd_rl.envs import TASKS, make_env, make_expert
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -89,10 +89,7 @@ def main(argv=None) -> list[dict]:
         if r["failed_seeds"]:
             print(f"{'':<16} failed seeds: {r['failed_seeds']}")
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-            json.dump({"disturbances": disturbances, "results": results}, f, indent=2)
-        os.replace(f.name, args.out)
+        write_text_atomic(args.out, json.dumps({"disturbances": disturbances, "results": results}, indent=2))
         print(f"wrote {args.out}")
     return results
 

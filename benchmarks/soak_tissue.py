@@ -19,12 +19,13 @@ import multiprocessing as mp
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import yaml
+
+from tdhd_rl._io import write_text_atomic
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TASKS = ("tissue_reach", "tissue_lift", "tissue_resection")
@@ -143,10 +144,7 @@ def main(argv=None) -> dict:
     for f in summary["failures"]:
         print(f"  {f['task']} seed {f['seed']}: {f['failure']}")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-            json.dump(summary, f, indent=2)
-        os.replace(f.name, args.out)
+        write_text_atomic(args.out, json.dumps(summary, indent=2))
     return summary
 
 

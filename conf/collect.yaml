@@ -1,5 +1,10 @@
 # python -m tdhd_rl.collect [suite=needle|tissue] [episodes_per_task=100] [workers=2] [out_dir=data/<suite>]
 # Scripted-expert demonstrations, one HDF5 file per successful episode (docs/data.md).
+# Types and ranges: tdhd_rl.config_schema.CollectConfig.
+defaults:
+  - collect_schema
+  - _self_
+
 suite: needle
 tasks: null                 # null: the suite's subtasks (needle_reach, needle_pick, needle_regrasp)
 episodes_per_task: 100      # successful episodes kept per task (the paper: 100 per subtask)

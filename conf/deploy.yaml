@@ -2,7 +2,9 @@
 # Runs a trained policy + horizon strategy on the hardware env (docs/hardware.md): homes the
 # arms, executes `episodes` episodes chunk by chunk through the safety layer, and writes
 # episodes.json into out_dir.
+# Types and ranges: tdhd_rl.config_schema.DeployConfig.
 defaults:
+  - deploy_schema
   - env: hardware
   - strategy: tdhd_pi0_needle
   - _self_

@@ -1,8 +1,10 @@
-# python -m tdhd_rl.evaluate checkpoint=runs/pi0_needle/policy.pt [strategy=tdhd|fixed_s5..fixed_s25|fixed_smax]
-#   python -m tdhd_rl.evaluate --multirun strategy=fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd seed=0,1,2
+# python -m tdhd_rl.evaluate checkpoint=runs/pi0_needle/policy.pt [strategy=tdhd|tdhd_pi0_needle|fixed [strategy.s=10]]
+#   python -m tdhd_rl.evaluate --multirun strategy=fixed strategy.s=5,10,15,20,25 seed=0,1,2
 # Rollouts of a checkpoint + a horizon strategy through a torchrl Collector; writes episodes.csv,
-# chunks.csv, metrics.json and results.md into out_dir (docs/evaluation.md).
+# chunks.csv, metrics.json and results.md into out_dir (docs/evaluation.md). Types and ranges are
+# checked by tdhd_rl.config_schema.EvaluateConfig.
 defaults:
+  - evaluate_schema
   - env: needle
   - strategy: tdhd
   - _self_

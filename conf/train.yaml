@@ -1,6 +1,8 @@
 # python -m tdhd_rl.train [suite=needle|tissue] [policy=pi0|pi05] [steps=6000] [data_dir=data/<suite>]
-# Offline behaviour cloning with the flow-matching loss on HDF5 demonstrations (docs/training.md).
+# Offline behaviour cloning with the flow-matching loss on HDF5 demonstrations (docs/data.md,
+# "Training"). Types and ranges: tdhd_rl.config_schema.TrainConfig.
 defaults:
+  - train_schema
   - policy: pi0
   - _self_
 

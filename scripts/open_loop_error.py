@@ -59,7 +59,7 @@ def main(argv=None) -> dict:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     policy = load_policy(args.checkpoint).eval()
-    policy.sampler.num_samples = 1
+    policy.set_num_samples(1)  # one trajectory per copy of the observation: `samples` copies per frame
     files = episode_files(args.data_dir, [args.task], args.split)[: args.episodes]
     if not files:
         raise FileNotFoundError(f"no {args.split} episodes of {args.task} under {args.data_dir}")

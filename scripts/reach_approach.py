@@ -21,17 +21,19 @@ from tdhd_rl._io import write_text_atomic
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.envs.tasks.needle import needle_frame
 from tdhd_rl.modules import load_policy
+from tdhd_rl.transforms import FixedHorizon, gated_policy
 
 
-def episode(policy, seed: int, s: int) -> dict:
+def episode(policy, actor, seed: int, s: int) -> dict:
+    """One reach episode, executing the first ``s`` steps of each chunk of ``actor``
+    (:func:`gated_policy`: the chunk in the env's units, TCP positions absolute)."""
     env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size))
     td = env.reset()
-    unnormalize = policy.unnormalizer()  # the chunk in the env's units, TCP positions absolute
     best, steps, reached = None, 0, False
     max_steps = TASKS["needle_reach"].max_steps
     while steps < max_steps and not reached:
         with torch.no_grad():
-            chunk = unnormalize(policy(td.clone()))[keys.CHUNK]
+            chunk = actor(td.clone())[keys.CHUNK]
         for action in chunk[:s]:
             td = env.step(td.set(keys.ACTION, action))["next"]
             steps += 1
@@ -60,12 +62,12 @@ def main(argv=None) -> dict:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     torch.set_num_threads(args.threads)
     policy = load_policy(args.checkpoint).eval()
-    policy.sampler.num_samples = 1
     if not 1 <= args.s <= policy.config.horizon:
         p.error(f"--s must be in [1, {policy.config.horizon}], got {args.s}")
+    actor = gated_policy(policy, FixedHorizon(args.s, num_samples=1))
     rows = []
     for i in range(args.episodes):
-        row = episode(policy, args.seed + i, args.s)
+        row = episode(policy, actor, args.seed + i, args.s)
         rows.append(row)
         print(f"seed {row['seed']}: reached {row['reached']!s:5} in {row['steps']:3d} steps; closest "
               f"{row['closest_mm']:5.1f} mm (xy {row['xy_mm']:5.1f}, z {row['z_mm']:5.1f})", flush=True)

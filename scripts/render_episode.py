@@ -7,16 +7,14 @@ The PNG has one column per keyframe (evenly spaced over the episode, first and l
 and three rows (exterior, left wrist, right wrist), with a thin white gap between tiles, the row
 names on the left and, above each column, the step index and the stage name. The GIF shows the
 three views side by side, every ``--gif-every``-th frame, at ``--fps``. Both files are written
-atomically (a temporary file in the same folder, then ``os.replace``).
+atomically (``tdhd_rl._io.atomic_path``: a temporary file in the same folder, then a rename).
 
 ``main(argv)`` is importable (tests call it directly) and returns a summary dict.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -147,20 +145,11 @@ def gif_frames(frames: list[dict], every: int = 2, scale: float = 1.0) -> list[n
 
 
 def _atomic_write(path: Path, write) -> None:
-    """``write(tmp_path)`` to a temporary file beside ``path``, then ``os.replace`` it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; give it a normal file's mode
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``write(tmp_path)`` to a temporary file beside ``path``, then rename it over ``path``."""
+    from tdhd_rl._io import atomic_path
+
+    with atomic_path(path, prefix=f".{path.stem}.") as tmp:
+        write(str(tmp))
 
 
 def main(argv=None) -> dict:

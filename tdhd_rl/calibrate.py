@@ -21,29 +21,27 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
+from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
+from tdhd_rl.config_schema import CalibrateConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import calibrate_thresholds, samples_divergence, select_horizon, validate_rule_parameters
-from tdhd_rl.transforms.tdhd import DEFAULTS
+from tdhd_rl.transforms import TDHDTransform, calibrate_thresholds, samples_divergence, select_horizon
 
 log = logging.getLogger(__name__)
 __all__ = ["calibrate"]
 
 
-def validate(cfg: dict) -> None:
+def validate(cfg) -> dict:
+    """The config checked (types and ranges: :class:`CalibrateConfig`; the suite's tasks and
+    the checkpoint here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
 
-    cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
-    for name in ("observations", "batch_size"):
-        if isinstance(cfg[name], bool) or not isinstance(cfg[name], int) or cfg[name] < 1:
-            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
-    if not 0.0 < cfg["quantile"] <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1], got {cfg['quantile']!r}.")
-    validate_rule_parameters(theta_abs=DEFAULTS["theta_abs"], r_thresh=DEFAULTS["r_thresh"], s_min=cfg["s_min"],
-                             s_max=cfg["s_max"], xi=cfg["xi"])
+    cfg = checked(CalibrateConfig, cfg)
+    cfg["tasks"] = resolve_tasks(cfg["suite"], cfg["tasks"])
     if not Path(cfg["checkpoint"]).exists():
         raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+    return cfg
 
 
 def _plot(path: Path, divergence: np.ndarray, exec_len: np.ndarray, thresholds: dict, s_max: int) -> None:
@@ -69,13 +67,14 @@ def _plot(path: Path, divergence: np.ndarray, exec_len: np.ndarray, thresholds: 
 
 
 @torch.no_grad()
-def calibrate(cfg: dict) -> dict:
+def calibrate(cfg) -> dict:
     """Measure divergences on held-out observations, write the strategy YAML; return a summary."""
-    validate(cfg)
+    cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     torch.manual_seed(cfg["seed"])
     policy = load_policy(cfg["checkpoint"]).eval()
-    policy.sampler.num_samples = 2
+    num_samples = TDHDTransform.min_samples  # the pair (A1, A2) the gate compares
+    policy.set_num_samples(num_samples)
     files = episode_files(cfg["data_dir"], cfg["tasks"], cfg["split"])
     if not files:
         raise FileNotFoundError(f"no {cfg['split']} episodes of {list(cfg['tasks'])} under {cfg['data_dir']}.")
@@ -87,7 +86,7 @@ def calibrate(cfg: dict) -> dict:
             n = min(cfg["batch_size"], cfg["observations"] - sum(len(d) for d in divergences))
             batch = dataset.sample(n, generator=generator)
             out = policy(batch.select(*policy.encoder.in_keys, strict=False))
-            divergences.append(samples_divergence(out.get(("vla_action", "samples"))))
+            divergences.append(samples_divergence(out.get(keys.SAMPLES)))
             bar.update(n)
     divergence = torch.cat(divergences)
     thresholds = calibrate_thresholds(divergence, s_max=cfg["s_max"], quantile=cfg["quantile"], xi=cfg["xi"])
@@ -103,7 +102,7 @@ def calibrate(cfg: dict) -> dict:
         "_target_": "tdhd_rl.transforms.TDHDTransform",
         "theta_abs": float(f"{thresholds['theta_abs']:.6g}"),
         "r_thresh": float(f"{thresholds['r_thresh']:.6g}"),
-        "s_min": cfg["s_min"], "s_max": cfg["s_max"], "xi": cfg["xi"], "num_samples": 2,
+        "s_min": cfg["s_min"], "s_max": cfg["s_max"], "xi": cfg["xi"], "num_samples": num_samples,
     }
     write_text_atomic(out, header + OmegaConf.to_yaml(OmegaConf.create(strategy)))
     lengths = exec_len.numpy()
@@ -122,7 +121,7 @@ def calibrate(cfg: dict) -> dict:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="calibrate")
 def main(cfg: DictConfig) -> None:
-    summary = calibrate(OmegaConf.to_container(cfg, resolve=True))
+    summary = calibrate(cfg)
     print(f"theta_abs={summary['theta_abs']} r_thresh={summary['r_thresh']} -> {summary['strategy_file']}")
     print(f"mean executed length on {summary['observations']} held-out chunks: {summary['mean_exec_len']:.2f}")
 

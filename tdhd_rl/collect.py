@@ -9,17 +9,17 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing as mp
-import os
-import tempfile
 from pathlib import Path
 
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tqdm import tqdm
 
 from tdhd_rl import keys
+from tdhd_rl._io import write_text_atomic
+from tdhd_rl.config_schema import CollectConfig, checked
 
 log = logging.getLogger(__name__)
 _ENVS: dict = {}  #: per worker process: task -> env
@@ -79,15 +79,16 @@ def collect_one(job: tuple) -> dict:
 
 
 def _takeover_policy(takeover: dict):
-    """The learned policy of ``takeover.checkpoint`` as a chunk callable (one per worker)."""
+    """The learned policy of ``takeover.checkpoint`` as a chunk policy (one per worker): one
+    sample per chunk, its first ``execute`` steps (a fixed horizon), unnormalized to absolute
+    TCP targets in the env's units (:func:`~tdhd_rl.transforms.gated_policy`)."""
     from tdhd_rl.modules import load_policy
+    from tdhd_rl.transforms import FixedHorizon, gated_policy
 
-    key = str(takeover["checkpoint"])
+    key = (str(takeover["checkpoint"]), int(takeover["execute"]))
     if key not in _POLICIES:
-        policy = load_policy(key).eval()
-        policy.sampler.num_samples = 1
-        unnormalize = policy.unnormalizer()  # absolute TCP targets in the env's units
-        _POLICIES[key] = lambda td: unnormalize(policy(td))
+        policy = load_policy(key[0]).eval()
+        _POLICIES[key] = gated_policy(policy, FixedHorizon(key[1], num_samples=1))
     return _POLICIES[key]
 
 
@@ -111,41 +112,22 @@ def plan(cfg) -> list[tuple]:
     return jobs
 
 
-def validate(cfg) -> None:
+def validate(cfg) -> dict:
+    """The config checked (types and ranges: :class:`~tdhd_rl.config_schema.CollectConfig`; the
+    suite's tasks and the takeover settings here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
 
+    cfg = checked(CollectConfig, cfg)
     try:
-        cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
+        cfg["tasks"] = resolve_tasks(cfg["suite"], cfg["tasks"])
     except ValueError as err:
         raise ValueError(f"collect: {err}") from None
-    n = cfg["episodes_per_task"]
-    if not isinstance(n, int) or not 1 <= n <= 1000:
-        raise ValueError(f"episodes_per_task must be an integer in [1, 1000], got {n!r}.")
-    if not 0.0 <= cfg["train_fraction"] <= 1.0:
-        raise ValueError(f"train_fraction must be in [0, 1], got {cfg['train_fraction']!r}.")
-    if not isinstance(cfg["workers"], int) or cfg["workers"] < 1:
-        raise ValueError(f"workers must be a positive integer, got {cfg['workers']!r}.")
-    perturb = cfg.get("perturb") or {}
-    cfg["perturb"] = {"rate": float(perturb.get("rate", 0.0)), "scale": float(perturb.get("scale", 0.0)),
-                      "start_steps": perturb.get("start_steps", 0)}
-    if isinstance(cfg["perturb"]["start_steps"], bool) or not isinstance(cfg["perturb"]["start_steps"], int) or cfg["perturb"]["start_steps"] < 0:
-        raise ValueError(f"perturb.start_steps must be a non-negative integer, got {cfg['perturb']['start_steps']!r}.")
-    if not 0.0 <= cfg["perturb"]["rate"] <= 1.0:
-        raise ValueError(f"perturb.rate must be in [0, 1], got {cfg['perturb']['rate']!r}.")
-    if not 0.0 <= cfg["perturb"]["scale"] <= 0.05:
-        raise ValueError(f"perturb.scale must be in [0, 0.05] m, got {cfg['perturb']['scale']!r}.")
-    takeover = dict(cfg.get("takeover") or {})
-    cfg["takeover"] = {"checkpoint": takeover.get("checkpoint"), "max_step": takeover.get("max_step", 60),
-                       "execute": takeover.get("execute", 10)}
-    takeover = cfg["takeover"]
+    perturb, takeover = cfg["perturb"], cfg["takeover"]
     if takeover["checkpoint"] is not None:
         if not Path(takeover["checkpoint"]).is_file():
             raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
-        if cfg["perturb"]["rate"] > 0 or cfg["perturb"]["start_steps"] > 0:
+        if perturb["rate"] > 0 or perturb["start_steps"] > 0:
             raise ValueError("takeover.checkpoint and perturb.* both set: choose one way of leaving the expert's path.")
-        execute = takeover["execute"]
-        if isinstance(execute, bool) or not isinstance(execute, int) or execute < 1:
-            raise ValueError(f"takeover.execute must be a positive integer, got {execute!r}.")
         limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
         takeover["max_step"] = limits  # per task from here on
         for task in cfg["tasks"]:
@@ -154,13 +136,11 @@ def validate(cfg) -> None:
             limit = limits[task]
             if isinstance(limit, bool) or not isinstance(limit, int) or limit < 0:
                 raise ValueError(f"takeover.max_step for {task} must be a non-negative integer, got {limit!r}.")
-    if not isinstance(cfg["max_attempts"], int) or not 1 <= cfg["max_attempts"] <= 10:
-        raise ValueError(f"max_attempts must be an integer in [1, 10], got {cfg['max_attempts']!r}.")
+    return cfg
 
 
 def run(cfg) -> dict:
-    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
-    validate(cfg)
+    cfg = validate(cfg)
     jobs = plan(cfg)
     out_dir = Path(cfg["out_dir"])
     results = []
@@ -179,9 +159,7 @@ def run(cfg) -> dict:
         bar.close()
     summary = _summarize(cfg, results)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out_dir, delete=False, suffix=".tmp") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(f.name, out_dir / "collection.json")
+    write_text_atomic(out_dir / "collection.json", json.dumps(summary, indent=2))
     if cfg.get("export_lerobot"):
         from tdhd_rl.data.dataset import episode_files
         from tdhd_rl.data.lerobot import export_lerobot

@@ -9,23 +9,22 @@ from __future__ import annotations
 import hydra
 import torch
 from omegaconf import DictConfig
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl.testing import MockDualArmEnv, StandInChunkPolicy
-from tdhd_rl.transforms import ChunkExecutor
+from tdhd_rl.transforms import execution_stack
 
 
-def make_env(cfg: DictConfig) -> TransformedEnv:
+def make_env(cfg: DictConfig, policy: StandInChunkPolicy, strategy) -> TransformedEnv:
+    """The mock env under the execution stack (the stand-in's chunks need no unnormalizer)."""
     base = MockDualArmEnv(batch_size=[cfg.num_envs], seed=cfg.seed, **cfg.mock_env)
-    strategy = hydra.utils.instantiate(cfg.strategy)
-    return TransformedEnv(base, Compose(ChunkExecutor(horizon=cfg.horizon), strategy))
+    return TransformedEnv(base, execution_stack(policy, strategy))
 
 
-def make_policy(cfg: DictConfig, num_samples: int) -> StandInChunkPolicy:
+def make_policy(cfg: DictConfig) -> StandInChunkPolicy:
     return StandInChunkPolicy(
         horizon=cfg.horizon,
-        num_samples=num_samples,
         eps=cfg.policy.eps,
         rate_range=tuple(cfg.policy.rate_range),
         seed=cfg.seed,
@@ -34,9 +33,9 @@ def make_policy(cfg: DictConfig, num_samples: int) -> StandInChunkPolicy:
 
 def run(cfg: DictConfig) -> dict:
     """Roll out ``num_chunks`` chunks per env; return the per-chunk table and the summary."""
-    env = make_env(cfg)
-    strategy = env.transform[-1]
-    policy = make_policy(cfg, strategy.num_samples)
+    strategy = hydra.utils.instantiate(cfg.strategy)
+    policy = make_policy(cfg)
+    env = make_env(cfg, policy, strategy)  # sets the policy's K to the strategy's
     with torch.no_grad():
         rollout = env.rollout(cfg.num_chunks, policy, break_when_any_done=False)
     nxt = rollout["next"]

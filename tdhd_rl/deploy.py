@@ -16,37 +16,35 @@ import hydra
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import Compose, TransformedEnv
+from omegaconf import DictConfig
+from torchrl.envs import TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
+from tdhd_rl.config_schema import DeployConfig, checked
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import ChunkExecutor
+from tdhd_rl.transforms import execution_stack
 
 log = logging.getLogger(__name__)
 
 
-def validate(cfg: dict) -> None:
-    if not isinstance(cfg["episodes"], int) or cfg["episodes"] < 1:
-        raise ValueError(f"episodes must be a positive integer, got {cfg['episodes']!r}")
-    if not isinstance(cfg["hold_steps"], int) or cfg["hold_steps"] < 0:
-        raise ValueError(f"hold_steps must be a non-negative integer, got {cfg['hold_steps']!r}")
+def validate(cfg) -> dict:
+    """The config checked (types and ranges: :class:`DeployConfig`; the checkpoint here)."""
+    cfg = checked(DeployConfig, cfg)
     if not Path(cfg["checkpoint"]).exists():
         raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist")
+    return cfg
 
 
 def build(cfg: dict):
-    """(env with executor + unnormalizer + strategy, policy)."""
+    """(env under the execution stack: executor + unnormalizer + strategy, policy)."""
     policy = load_policy(cfg["checkpoint"]).eval()
     strategy = instantiate(cfg["strategy"])
-    policy.sampler.num_samples = strategy.num_samples
     env_cfg = dict(cfg["env"])
     if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
         raise ValueError(f"env.image_size {tuple(env_cfg['image_size'])} differs from the policy's {tuple(policy.config.image_size)}")
     base = instantiate(env_cfg, _convert_="all")
-    env = TransformedEnv(base, Compose(ChunkExecutor(horizon=policy.config.horizon, hold_steps=cfg["hold_steps"]),
-                                       policy.unnormalizer(), strategy))
+    env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
     return env, policy
 
 
@@ -74,8 +72,8 @@ def check_latency(env, policy, repeats: int = 8) -> float:
     return typical
 
 
-def run(cfg: dict) -> list[dict]:
-    validate(cfg)
+def run(cfg) -> list[dict]:
+    cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     env, policy = build(cfg)
     base = env.base_env
@@ -115,7 +113,7 @@ def run(cfg: dict) -> list[dict]:
 
 @hydra.main(config_path="../conf", config_name="deploy", version_base=None)
 def main(cfg: DictConfig) -> None:
-    run(OmegaConf.to_container(cfg, resolve=True))
+    run(cfg)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Evaluate a checkpoint with a horizon strategy: ``python -m tdhd_rl.evaluate``.
 
 Rollouts run through ``torchrl.collectors.Collector`` over a batch of suite envs with the
-strategy and a ``ChunkExecutor`` in the env stack. Every finished episode's stage successes
+execution stack (:func:`~tdhd_rl.transforms.execution_stack`: executor, unnormalizer, strategy)
+in the env. The config is checked against :class:`~tdhd_rl.config_schema.EvaluateConfig`. Every finished episode's stage successes
 (hierarchical), steps and chunks are recorded; the paper's rates with Wilson 95% intervals, the
 mean executed length per stage, and the per-chunk record are written to ``out_dir``.
 """
@@ -18,36 +19,31 @@ import hydra
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from tqdm import tqdm
 
 from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
+from tdhd_rl.config_schema import EvaluateConfig, checked
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
-from tdhd_rl.transforms import ChunkExecutor, MultiViewVideo
+from tdhd_rl.transforms import MultiViewVideo, execution_stack
 
 log = logging.getLogger(__name__)
 
 
-def validate(cfg: dict) -> None:
-    if cfg.get("collector", "single") not in ("single", "multi_sync"):
-        raise ValueError(f"collector must be 'single' or 'multi_sync', got {cfg['collector']!r}.")
+def validate(cfg) -> dict:
+    """The config checked (types and ranges: :class:`EvaluateConfig`; the env and the checkpoint
+    here), as a plain dict."""
+    cfg = checked(EvaluateConfig, cfg)
     if cfg["env"]["name"] not in TASKS:
         raise ValueError(f"unknown env {cfg['env']['name']!r}; choose one of {sorted(TASKS)}.")
-    for name in ("episodes", "num_envs", "chunks_per_batch"):
-        if not isinstance(cfg[name], int) or cfg[name] < 1:
-            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
-    video = cfg.get("video") or {}
-    for name in ("episodes", "every", "scale"):
-        value = video.get(name, 1)
-        if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "episodes" else 1):
-            raise ValueError(f"video.{name} must be a {'non-negative' if name == 'episodes' else 'positive'} integer, got {value!r}.")
     if not Path(cfg["checkpoint"]).exists():
         raise FileNotFoundError(f"checkpoint {cfg['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+    return cfg
 
 
 def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path):
@@ -59,13 +55,11 @@ def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Pa
                                               scale=video.get("scale", 2), prefix="env0_episode"))
 
 
-def _worker_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, strategy_cfg: dict,
-                horizon: int, hold_steps: int, unnormalizer, threads: int):
-    """One unbatched env with executor + unnormalizer + strategy: a MultiSyncCollector worker's env."""
+def _worker_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, stack, threads: int):
+    """One unbatched env under its own copy of the execution stack: a MultiSyncCollector worker's env."""
     torch.set_num_threads(threads)
     base = _make_env(name, seed=seed, env_cfg=env_cfg, video=video, video_dir=video_dir)
-    return TransformedEnv(base, Compose(ChunkExecutor(horizon=horizon, hold_steps=hold_steps), unnormalizer,
-                                        instantiate(strategy_cfg)))
+    return TransformedEnv(base, stack)
 
 
 def build(cfg: dict, policy):
@@ -95,12 +89,11 @@ def make_collector(cfg: dict, policy, strategy, makers):
     n_envs, frames = cfg["num_envs"], cfg["num_envs"] * cfg["chunks_per_batch"]
     if cfg.get("collector", "single") == "multi_sync":
         threads = max(1, int(cfg["threads"]) // n_envs)
+        stack = execution_stack(policy, strategy, hold_steps=cfg["hold_steps"])
         workers = [
-            functools.partial(_worker_env, **maker.keywords, name=maker.args[0], strategy_cfg=cfg["strategy"],
-                              horizon=policy.config.horizon, hold_steps=cfg["hold_steps"],
-                              # its own copy of the statistics: the collector ships the policy's
-                              # tensors to the workers separately
-                              unnormalizer=copy.deepcopy(policy.unnormalizer()),
+            # each worker its own copy of the stack (the unnormalizer's statistics included): the
+            # collector ships the policy's tensors to the workers separately
+            functools.partial(_worker_env, **maker.keywords, name=maker.args[0], stack=copy.deepcopy(stack),
                               threads=threads)
             for maker in makers
         ]
@@ -108,20 +101,16 @@ def make_collector(cfg: dict, policy, strategy, makers):
                                   num_sub_threads=threads,
                                   auto_register_policy_transforms=False)
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
-    env = TransformedEnv(
-        base,
-        Compose(ChunkExecutor(horizon=policy.config.horizon, hold_steps=cfg["hold_steps"]), policy.unnormalizer(), strategy),
-    )
+    env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
     return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
 
 
-def evaluate(cfg: dict) -> dict:
-    validate(cfg)
+def evaluate(cfg) -> dict:
+    cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     policy = load_policy(cfg["checkpoint"]).eval()
     cfg = {**cfg, "policy_variant": policy.config.variant}
-    strategy, makers = build(cfg, policy)
-    policy.sampler.num_samples = strategy.num_samples
+    strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy
     stages = TASKS[cfg["env"]["name"]].stages  # in the suite's order
     n_envs = cfg["num_envs"]
     collector = make_collector(cfg, policy, strategy, makers)
@@ -206,6 +195,7 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
     metrics = {
         "strategy": repr(strategy),
         "strategy_name": cfg.get("strategy_name"),  # the conf/strategy choice, when run by Hydra
+        "strategy_config": cfg["strategy"],  # what summarize reads (kind, s, s_max)
         "env": cfg["env"]["name"],
         "policy": cfg.get("policy_variant"),
         "checkpoint": str(cfg["checkpoint"]),
@@ -240,8 +230,8 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    choice = HydraConfig.get().runtime.choices.get("strategy")
-    metrics = evaluate({**OmegaConf.to_container(cfg, resolve=True), "strategy_name": choice})
+    cfg.strategy_name = HydraConfig.get().runtime.choices.get("strategy")
+    metrics = evaluate(cfg)
     for k, r in metrics["rates"].items():
         lo, hi = r["ci95"]
         print(f"{k:>28}: {100 * r['value']:5.1f}%  [{100 * lo:.1f}, {100 * hi:.1f}]  ({r['successes']}/{r['trials']})")

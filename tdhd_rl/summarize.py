@@ -10,13 +10,15 @@ sweep — by adding their successes and trials. Writes Markdown:
   horizon with the best SR_e2e, then the best stage rates, of those evaluated) and TDHD, per stage;
 - the full list of runs, with mean executed lengths.
 
-Every rate carries its Wilson 95% interval and trial count.
+Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
+``s`` or ``s_max``) is read from the config it ran with: the ``strategy_config`` that
+``tdhd_rl.evaluate`` writes into ``metrics.json``, or else the Hydra config saved beside it
+(``.hydra/config.yaml`` of the run).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -31,14 +33,33 @@ def _cell(rate: dict) -> str:
     return f"{100 * rate['value']:.1f} [{100 * lo:.0f}-{100 * hi:.0f}] (n={rate['trials']})" if rate["trials"] else "-"
 
 
-def _fixed_s(strategy: str) -> int | None:
-    match = re.match(r"FixedHorizon\(s=(\d+)", strategy)
-    return int(match.group(1)) if match else None
+def _strategy_config(path: Path, metrics: dict) -> dict:
+    """The strategy config a run's ``metrics.json`` (at ``path``) was evaluated with."""
+    if metrics.get("strategy_config"):
+        return metrics["strategy_config"]
+    saved = path.parent / ".hydra" / "config.yaml"
+    if saved.exists():
+        from omegaconf import OmegaConf
+
+        strategy = OmegaConf.load(saved).get("strategy")
+        if strategy is not None:
+            return OmegaConf.to_container(strategy, resolve=True)
+    raise ValueError(f"{path}: no strategy_config in it and no Hydra config ({saved}) beside it: cannot tell "
+                     f"which strategy the run used; re-run python -m tdhd_rl.evaluate.")
 
 
-def _s_max(strategy: str) -> int | None:
-    match = re.search(r"s_max=(\d+)", strategy)
-    return int(match.group(1)) if match else None
+def _kind(config: dict) -> str:
+    return str(config.get("_target_", "")).rsplit(".", 1)[-1]
+
+
+def _fixed_s(run: dict) -> int | None:
+    """``s`` of a fixed-horizon run, None for any other strategy."""
+    config = run["strategy_config"]
+    return int(config["s"]) if _kind(config) == "FixedHorizon" else None
+
+
+def _is_tdhd(run: dict) -> bool:
+    return _kind(run["strategy_config"]) == "TDHDTransform"
 
 
 def load_runs(root: str | Path) -> list[dict]:
@@ -49,6 +70,7 @@ def load_runs(root: str | Path) -> list[dict]:
     groups = defaultdict(list)
     for path in paths:
         m = json.loads(path.read_text())
+        m["strategy_config"] = _strategy_config(path, m)
         groups[(m.get("env", ""), m["checkpoint"], m["strategy"])].append(m)
     runs = []
     for (env, checkpoint, strategy), ms in groups.items():
@@ -67,6 +89,7 @@ def load_runs(root: str | Path) -> list[dict]:
                     cut[stage].append(v)
         runs.append({
             "env": env, "checkpoint": checkpoint, "strategy": strategy, "runs": len(ms),
+            "strategy_config": ms[0]["strategy_config"],
             "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
             "strategy_name": ms[0].get("strategy_name"),
             "episodes": sum(m["episodes"] for m in ms), "rates": rates,
@@ -77,8 +100,8 @@ def load_runs(root: str | Path) -> list[dict]:
 
 
 def _execution(run: dict) -> str:
-    s = _fixed_s(run["strategy"])
-    return f"fixed s={s}" if s is not None else ("TDHD" if run["strategy"].startswith("TDHD") else run["strategy"])
+    s = _fixed_s(run)
+    return f"fixed s={s}" if s is not None else ("TDHD" if _is_tdhd(run) else run["strategy"])
 
 
 def _stage_names(runs: list[dict]) -> tuple[list[str], list[str]]:
@@ -92,12 +115,12 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _best_fixed(runs: list[dict], stages: list[str]) -> dict | None:
-    fixed = [r for r in runs if _fixed_s(r["strategy"]) is not None]
+    fixed = [r for r in runs if _fixed_s(r) is not None]
     if not fixed:
         return None
     return max(fixed, key=lambda r: (r["rates"].get("e2e", {}).get("value", 0.0),
                                      sum(r["rates"][s]["value"] for s in stages if s in r["rates"]),
-                                     -_fixed_s(r["strategy"])))
+                                     -_fixed_s(r)))
 
 
 def summarize(root: str | Path) -> str:
@@ -115,16 +138,16 @@ def summarize(root: str | Path) -> str:
         ]) + [""]
         for checkpoint in dict.fromkeys(r["checkpoint"] for r in env_runs):
             ck = [r for r in env_runs if r["checkpoint"] == checkpoint]
-            tdhd = [r for r in ck if r["strategy"].startswith("TDHD")]
-            s_max = _s_max(tdhd[0]["strategy"]) if tdhd else max((_fixed_s(r["strategy"]) or 0) for r in ck)
+            tdhd = [r for r in ck if _is_tdhd(r)]
+            s_max = int(tdhd[0]["strategy_config"]["s_max"]) if tdhd else max((_fixed_s(r) or 0) for r in ck)
             rows = []
             for r in ck:
-                if _fixed_s(r["strategy"]) == s_max:
+                if _fixed_s(r) == s_max:
                     rows.append([f"Fixed s_max (s={s_max})", *(_cell(r["rates"][s]) for s in stages)])
                     break
             best = _best_fixed(ck, stages)
             if best is not None:
-                rows.append([f"Fixed s_best (s={_fixed_s(best['strategy'])})", *(_cell(best["rates"][s]) for s in stages)])
+                rows.append([f"Fixed s_best (s={_fixed_s(best)})", *(_cell(best["rates"][s]) for s in stages)])
             rows += [[f"TDHD ({r['strategy_name'] or 'tdhd'})", *(_cell(r["rates"][s]) for s in stages)] for r in tdhd]
             out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}) (%)", ""]
             out += _table(["method", *stages], rows) + [""]
@@ -151,17 +174,17 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
     for ax, (env, checkpoint) in zip(axes[0], panels):
         ck = [r for r in runs if (r["env"], r["checkpoint"]) == (env, checkpoint)]
         stages, _ = _stage_names(ck)
-        fixed = sorted((r for r in ck if _fixed_s(r["strategy"]) is not None), key=lambda r: _fixed_s(r["strategy"]))
+        fixed = sorted((r for r in ck if _fixed_s(r) is not None), key=_fixed_s)
         for i, name in enumerate([*stages, "e2e"]):
             color = f"C{i}"
             if fixed:
-                xs = [_fixed_s(r["strategy"]) for r in fixed]
+                xs = [_fixed_s(r) for r in fixed]
                 ys = [100 * r["rates"][name]["value"] for r in fixed]
                 err = [[100 * max(0.0, r["rates"][name]["value"] - r["rates"][name]["ci95"][0]) for r in fixed],
                        [100 * max(0.0, r["rates"][name]["ci95"][1] - r["rates"][name]["value"]) for r in fixed]]
                 ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, color=color, label=f"{name} (fixed s)")
             for r in ck:
-                if r["strategy"].startswith("TDHD"):
+                if _is_tdhd(r):
                     lens = [v for v in r["mean_exec_len"].values()]
                     x = sum(lens) / len(lens) if lens else 0
                     rate = r["rates"][name]

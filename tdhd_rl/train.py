@@ -10,8 +10,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import hydra
@@ -21,6 +19,8 @@ from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from tdhd_rl import keys
+from tdhd_rl._io import atomic_path
+from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.envs.language import InstructionTokenizer
 from tdhd_rl.modules.policy import PADDING_MODES
@@ -31,33 +31,22 @@ CHECKPOINT = "checkpoint.pt"
 POLICY = "policy.pt"
 
 
-def validate(cfg: dict) -> None:
+def validate(cfg) -> dict:
+    """The config checked (types and ranges: :class:`~tdhd_rl.config_schema.TrainConfig`; the
+    suite's tasks and the logger's package here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
 
-    cfg["tasks"] = resolve_tasks(cfg.get("suite", "needle"), cfg.get("tasks"))
-    for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride"):
-        if not isinstance(cfg[name], int) or cfg[name] < 1:
-            raise ValueError(f"{name} must be a positive integer, got {cfg[name]!r}.")
-    shift = cfg.get("augment_shift", 0)
-    if isinstance(shift, bool) or not isinstance(shift, int) or shift < 0:
-        raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {shift!r}.")
-    if not 0.0 <= cfg["ema_decay"] < 1.0:
-        raise ValueError(f"ema_decay must be in [0, 1), got {cfg['ema_decay']!r}.")
-    if not cfg["lr"] > 0:
-        raise ValueError(f"lr must be positive, got {cfg['lr']!r}.")
-    if cfg.get("init_from") and cfg.get("resume") and (Path(cfg["out_dir"]) / CHECKPOINT).exists():
+    cfg = checked(TrainConfig, cfg)
+    cfg["tasks"] = resolve_tasks(cfg["suite"], cfg["tasks"])
+    if cfg["init_from"] and cfg["resume"] and (Path(cfg["out_dir"]) / CHECKPOINT).exists():
         log.info("resuming the run in %s: its checkpoint replaces init_from's weights", cfg["out_dir"])
-    if cfg.get("padding", "mask") not in PADDING_MODES:
-        raise ValueError(f"padding must be one of {PADDING_MODES}, got {cfg.get('padding')!r}.")
-    logger = cfg.get("logger", "csv")
-    if logger not in ("csv", "tensorboard"):
-        raise ValueError(f"logger must be 'csv' or 'tensorboard', got {logger!r}.")
-    if logger == "tensorboard":
+    if cfg["logger"] == "tensorboard":
         import importlib.util
 
         if importlib.util.find_spec("tensorboard") is None:
             raise ImportError("logger=tensorboard needs the tensorboard package (pip install tensorboard); "
                               "logger=csv needs nothing.")
+    return cfg
 
 
 def make_logger(kind: str, out: Path):
@@ -70,9 +59,8 @@ def make_logger(kind: str, out: Path):
 
 
 def _save_atomic(obj, path: Path) -> None:
-    with tempfile.NamedTemporaryFile(dir=path.parent, delete=False, suffix=".tmp") as f:
-        torch.save(obj, f)
-    os.replace(f.name, path)
+    with atomic_path(path, suffix=".tmp") as tmp:
+        torch.save(obj, tmp)
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
@@ -93,8 +81,8 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> 
 class Trainer:
     """The training run of one ``out_dir``; ``run()`` trains until ``steps`` (resuming if asked)."""
 
-    def __init__(self, cfg: dict):
-        validate(cfg)
+    def __init__(self, cfg):
+        cfg = validate(cfg)
         self.cfg = cfg
         self.out = Path(cfg["out_dir"])
         self.out.mkdir(parents=True, exist_ok=True)
@@ -238,7 +226,6 @@ def _init_from(path, config: PolicyConfig):
 
 
 def run(cfg) -> dict:
-    cfg = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
     return Trainer(cfg).run()
 
 

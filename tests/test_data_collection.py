@@ -161,12 +161,10 @@ def test_policy_takeover_drives_then_hands_over_to_the_expert():
 
 
 @pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
+def tiny_checkpoint(tmp_path_factory, tiny_policy_config):
     from tdhd_rl.modules import make_policy, save_policy
 
-    tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
-                horizon=8, num_steps=2, tokens_per_view=4, delta_action_dims=[0, 1, 2, 7, 8, 9],
-                delta_state_dims=[12, 13, 14, 18, 19, 20])
+    tiny = tiny_policy_config(delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[12, 13, 14, 18, 19, 20])
     return str(save_policy(make_policy(tiny, seed=0), tmp_path_factory.mktemp("ckpt") / "policy.pt"))
 
 

@@ -25,7 +25,7 @@ def test_every_strategy_config_instantiates(option, cls):
 def test_strategy_configs_cover_the_group():
     # the shipped options; `python -m tdhd_rl.calibrate out=conf/strategy/<name>.yaml` adds more
     options = {p.stem for p in (Path(CONF) / "strategy").glob("*.yaml")}
-    assert options >= {"tdhd", "tdhd_pi0_needle", "tdhd_pi0_tissue", "fixed", "fixed_smax", *(f"fixed_s{s}" for s in (5, 10, 15, 20, 25))}
+    assert options >= {"tdhd", "tdhd_pi0_needle", "tdhd_pi0_tissue", "fixed"}
     for name in options:
         assert isinstance(instantiate(demo_cfg(f"strategy={name}").strategy), (TDHDTransform, FixedHorizon)), name
 
@@ -49,16 +49,28 @@ def test_bad_strategy_value_is_reported():
         instantiate(demo_cfg("strategy.s_min=30").strategy)
 
 
+def test_tdhd_and_fixed_defaults_come_from_one_place():
+    from tdhd_rl.transforms.tdhd import DEFAULTS
+
+    tdhd = instantiate(demo_cfg("strategy=tdhd").strategy)
+    assert {k: getattr(tdhd, k) for k in DEFAULTS} == DEFAULTS and tdhd.num_samples == 2
+    fixed = instantiate(demo_cfg("strategy=fixed").strategy)
+    assert fixed.s == DEFAULTS["s_max"] and fixed.num_samples == 1  # Fixed s_max
+    assert instantiate(demo_cfg("strategy=fixed", "strategy.s=10").strategy).s == 10
+    # the calibrated files keep their own numbers
+    needle = instantiate(demo_cfg("strategy=tdhd_pi0_needle").strategy)
+    assert (needle.theta_abs, needle.r_thresh, needle.s_min, needle.s_max) == (0.148975, 1.66678, 5, 25)
+    tissue = instantiate(demo_cfg("strategy=tdhd_pi0_tissue").strategy)
+    assert (tissue.theta_abs, tissue.r_thresh) == (0.119751, 2.06683)
+
+
 @pytest.mark.parametrize("name, overrides", [("collect", []), ("train", []), ("train", ["policy=pi05"])])
 def test_app_configs_compose_and_validate(name, overrides):
-    from omegaconf import OmegaConf
-
     from tdhd_rl.collect import validate as validate_collect
     from tdhd_rl.train import validate as validate_train
 
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = OmegaConf.to_container(compose(config_name=name, overrides=overrides), resolve=True)
-    (validate_collect if name == "collect" else validate_train)(cfg)
+        cfg = (validate_collect if name == "collect" else validate_train)(compose(config_name=name, overrides=overrides))
     if name == "train":
         from tdhd_rl.modules import PolicyConfig
 

@@ -37,11 +37,10 @@ def test_hierarchical_rates_follow_the_paper():
 
 
 @pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
+def tiny_checkpoint(tmp_path_factory, tiny_policy_config):
     from tdhd_rl.modules import make_policy, save_policy
 
-    policy = make_policy(dict(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], width=32, expert_width=32,
-                              depth=2, heads=2, head_dim=16, horizon=12, num_steps=2, tokens_per_view=4), seed=0)
+    policy = make_policy(tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], horizon=12), seed=0)
     return save_policy(policy, tmp_path_factory.mktemp("ckpt") / "policy.pt")
 
 
@@ -56,18 +55,18 @@ def eval_cfg(checkpoint, out_dir, strategy, **overrides):
         cfg = compose(config_name="evaluate", overrides=[
             f"checkpoint={checkpoint}", f"strategy={strategy}", "env=needle_reach", "env.image_size=[16,16]",
             "env.max_steps=30", "episodes=3", "num_envs=2", "chunks_per_batch=2", "threads=1",
-            f"+out={out_dir}", *[f"{k}={v}" for k, v in overrides.items()]])
-    cfg = OmegaConf.to_container(cfg, resolve=False)
-    cfg["out_dir"] = str(out_dir)
-    cfg.pop("out")
-    return cfg
+            f"out_dir={out_dir}", *[f"{k}={v}" for k, v in overrides.items()]])
+    return OmegaConf.to_container(cfg, resolve=False)
 
 
-@pytest.mark.parametrize("strategy", ["tdhd", "fixed_s5"])
+S5 = {"strategy.s": 5}  #: with strategy "fixed": the fixed horizon s = 5
+
+
+@pytest.mark.parametrize("strategy", ["tdhd", "fixed"])
 def test_evaluate_app_writes_the_tables(tiny_checkpoint, tmp_path, strategy):
     from tdhd_rl.evaluate import evaluate
 
-    cfg = eval_cfg(tiny_checkpoint, tmp_path, strategy, **{"strategy.s_max": 10} if strategy == "tdhd" else {})
+    cfg = eval_cfg(tiny_checkpoint, tmp_path, strategy, **{"strategy.s_max": 10} if strategy == "tdhd" else S5)
     metrics = evaluate(cfg)
     assert metrics["episodes"] == 3
     assert set(metrics["rates"]) == {"reach", "e2e"}
@@ -83,8 +82,9 @@ def test_evaluate_app_writes_the_tables(tiny_checkpoint, tmp_path, strategy):
     assert [int(r["start_step"]) for r in first] == [sum(int(p["steps"]) for p in first[:i]) for i in range(len(first))]
     truncated = metrics["truncated_fraction"]["reach"]
     assert truncated == pytest.approx(sum(n < (10 if strategy == "tdhd" else 5) for n in lens) / len(lens))
-    if strategy == "fixed_s5":
+    if strategy == "fixed":
         assert set(lens) == {5} and truncated == 0.0
+    assert saved["strategy_config"]["_target_"].endswith("TDHDTransform" if strategy == "tdhd" else "FixedHorizon")
     assert "| strategy |" in (tmp_path / "results.md").read_text()
     assert (tmp_path / "exec_len_divergence.png").stat().st_size > 1000
     assert np.load(tmp_path / "divergence.npy").shape == (len(lens), 12)
@@ -104,8 +104,8 @@ def test_summarize_merges_runs(tiny_checkpoint, tmp_path):
     from tdhd_rl.evaluate import evaluate
     from tdhd_rl.summarize import summarize
 
-    for strategy in ("fixed_s5", "fixed_s10"):
-        evaluate(eval_cfg(tiny_checkpoint, tmp_path / strategy, strategy, episodes=2))
+    for s in (5, 10):
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path / f"fixed_s{s}", "fixed", episodes=2, **{"strategy.s": s}))
     table = summarize(tmp_path)
     assert table.count("FixedHorizon(s=") == 2
     assert "| method | reach | total (SR_e2e) |" in table and "pi0 + fixed s=5 |" in table
@@ -124,9 +124,14 @@ def test_experiment_configs_compose(name, env):
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
     assert cfg.env.name == env and cfg.episodes == 50
-    assert "tdhd" in cfg.hydra.sweeper.params.strategy
-    for option in str(cfg.hydra.sweeper.params.strategy).split(","):
-        assert (Path(conf) / "strategy" / f"{option}.yaml").exists(), option
+    params = cfg.hydra.sweeper.params
+    if name == "table1":  # Fixed s_max and TDHD
+        assert str(params.strategy).split(",") == ["fixed", "tdhd_pi0_needle"]
+        for option in str(params.strategy).split(","):
+            assert (Path(conf) / "strategy" / f"{option}.yaml").exists(), option
+    else:  # the paper's fixed-horizon sweep, one fixed config
+        assert cfg.strategy._target_.endswith("FixedHorizon") and params["strategy.s"] == "5,10,15,20,25"
+        assert f"strategy=tdhd_pi0_{env}" in (Path(conf) / "experiment" / f"{name}.yaml").read_text()
 
 
 @pytest.mark.slow
@@ -136,7 +141,7 @@ def test_multirun_cli_and_summarize(tiny_checkpoint, tmp_path, launcher):
     import sys
 
     args = [sys.executable, "-m", "tdhd_rl.evaluate", "--multirun", f"hydra/launcher={launcher}",
-            "strategy=fixed_s5,fixed_s10", f"checkpoint={tiny_checkpoint}", "env=needle_reach",
+            "strategy=fixed", "strategy.s=5,10", f"checkpoint={tiny_checkpoint}", "env=needle_reach",
             "env.image_size=[16,16]", "env.max_steps=30", "episodes=2", "chunks_per_batch=2", "threads=1",
             f"hydra.sweep.dir={tmp_path / 'sweep'}"]
     subprocess.run(args, check=True, cwd=tmp_path, capture_output=True)
@@ -150,12 +155,12 @@ def test_each_env_contributes_its_quota(tiny_checkpoint, tmp_path):
 
     from tdhd_rl.evaluate import evaluate
 
-    evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", episodes=5, num_envs=2))
+    evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", episodes=5, num_envs=2, **S5))
     envs = [int(r["env"]) for r in csv.DictReader((tmp_path / "episodes.csv").open())]
     assert sorted(envs) == [0, 0, 0, 1, 1]
 
 
-def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/policy.pt"):
+def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/policy.pt", config=None):
     from tdhd_rl.metrics import Rate
 
     def rate(k, n):
@@ -166,6 +171,7 @@ def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/po
     reach, pick = successes
     (root / "metrics.json").write_text(json.dumps({
         "strategy": strategy, "strategy_name": name, "env": "needle", "policy": "pi0", "checkpoint": checkpoint,
+        **({} if config is None else {"strategy_config": config}),
         "episodes": trials, "mean_exec_len": {"reach": 10.0, "pick": None},
         "rates": {"reach": rate(reach, trials), "pick": rate(pick, trials), "e2e": rate(pick, trials),
                   "pick|reach": rate(pick, reach)},
@@ -175,11 +181,20 @@ def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/po
 def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
     from tdhd_rl.summarize import load_runs, summarize
 
-    _metrics(tmp_path / "0", "FixedHorizon(s=5, num_samples=1)", (9, 4), 10)
-    _metrics(tmp_path / "1", "FixedHorizon(s=5, num_samples=1)", (10, 6), 10)  # a second seed: pooled
+    def fixed(s):
+        return {"_target_": "tdhd_rl.transforms.FixedHorizon", "s": s, "num_samples": 1}
+
+    _metrics(tmp_path / "0", "FixedHorizon(s=5, num_samples=1)", (9, 4), 10, config=fixed(5))
+    _metrics(tmp_path / "1", "FixedHorizon(s=5, num_samples=1)", (10, 6), 10, config=fixed(5))  # a second seed: pooled
     _metrics(tmp_path / "2", "FixedHorizon(s=25, num_samples=1)", (10, 8), 10)
+    # a run without strategy_config in its metrics: the strategy comes from the run's Hydra config
+    (tmp_path / "2" / ".hydra").mkdir()
+    (tmp_path / "2" / ".hydra" / "config.yaml").write_text(
+        "strategy:\n  _target_: tdhd_rl.transforms.FixedHorizon\n  s: 25\n  num_samples: 1\nepisodes: 10\n")
     _metrics(tmp_path / "3", "TDHDTransform(theta_abs=0.1, r_thresh=2.0, s_min=5, s_max=25, xi=1e-06, num_samples=2)",
-             (10, 9), 10, name="tdhd_pi0_needle")
+             (10, 9), 10, name="tdhd_pi0_needle",
+             config={"_target_": "tdhd_rl.transforms.TDHDTransform", "theta_abs": 0.1, "r_thresh": 2.0, "s_min": 5,
+                     "s_max": 25, "xi": 1e-6, "num_samples": 2})
     runs = load_runs(tmp_path)
     pooled = next(r for r in runs if r["strategy"].startswith("FixedHorizon(s=5"))
     assert pooled["runs"] == 2 and pooled["rates"]["pick"]["successes"] == 10 and pooled["rates"]["pick"]["trials"] == 20
@@ -193,6 +208,10 @@ def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
     main([str(tmp_path), "--out", str(tmp_path / "t" / "tables.md"), "--plot", str(tmp_path / "t" / "sweep.png")])
     assert (tmp_path / "t" / "tables.md").read_text() == table
     assert (tmp_path / "t" / "sweep.png").stat().st_size > 5000
+    # neither in metrics.json nor beside it: the error names the file
+    _metrics(tmp_path / "4", "FixedHorizon(s=7, num_samples=1)", (1, 1), 2)
+    with pytest.raises(ValueError, match=r"4/metrics.json: no strategy_config"):
+        load_runs(tmp_path)
 
 
 def test_evaluate_records_multi_view_videos(tiny_checkpoint, tmp_path):
@@ -200,13 +219,13 @@ def test_evaluate_records_multi_view_videos(tiny_checkpoint, tmp_path):
 
     from tdhd_rl.evaluate import evaluate
 
-    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", **{"video.episodes": 1, "video.scale": 1}))
+    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", **S5, **{"video.episodes": 1, "video.scale": 1}))
     assert list(metrics["videos"]) == ["videos/env0_episode0.gif"]
     frames = iio.imread(tmp_path / "videos" / "env0_episode0.gif")
     # three 16x16 views side by side under a caption band; every 2nd step of a 30-step episode + the last
     assert frames.shape[1:] == (12 + 16 + 4, 3 * 16 + 4 * 2, 3) and 2 <= frames.shape[0] <= 16
     with pytest.raises(ValueError, match="video.every must be a positive integer, got 0"):
-        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", **{"video.every": 0}))
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", **S5, **{"video.every": 0}))
 
 
 @pytest.mark.slow
@@ -215,7 +234,7 @@ def test_multi_sync_collector_gives_the_same_bookkeeping(tiny_checkpoint, tmp_pa
 
     from tdhd_rl.evaluate import evaluate
 
-    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", episodes=4, num_envs=2, collector="multi_sync",
+    metrics = evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", **S5, episodes=4, num_envs=2, collector="multi_sync",
                                 **{"video.episodes": 1}))
     assert metrics["episodes"] == 4 and metrics["rates"]["reach"]["trials"] == 4
     assert metrics["mean_exec_len"]["reach"] == 5.0
@@ -228,4 +247,4 @@ def test_unknown_collector_is_named(tiny_checkpoint, tmp_path):
     from tdhd_rl.evaluate import evaluate
 
     with pytest.raises(ValueError, match="collector must be 'single' or 'multi_sync', got 'ray'"):
-        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed_s5", collector="ray"))
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", **S5, collector="ray"))

@@ -16,9 +16,12 @@ from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_
 from tdhd_rl.transforms import ChunkExecutor, TDHDTransform
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
-TINY = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2,
-            head_dim=16, horizon=8, num_steps=4)
 STEPS = 250
+
+
+@pytest.fixture
+def tiny(tiny_policy_config):
+    return tiny_policy_config(variant="pi05", num_steps=4, tokens_per_view=16)
 INSTRUCTION = "move the left instrument to the needle midpoint"
 
 
@@ -35,8 +38,8 @@ def observations(batch=3, size=(16, 16), seed=0):
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 @pytest.mark.parametrize("num_samples", [1, 2, 3])
-def test_shapes_and_dtypes(variant, num_samples):
-    policy = make_policy({**TINY, "variant": variant, "num_samples": num_samples}, seed=0)
+def test_shapes_and_dtypes(variant, num_samples, tiny):
+    policy = make_policy({**tiny, "variant": variant, "num_samples": num_samples}, seed=0)
     out = policy(observations())
     assert out[keys.SAMPLES].shape == (3, num_samples, 8, 14) and out[keys.SAMPLES].dtype == torch.float32
     assert out[keys.NOISE].shape == (3, num_samples, 8, 14)
@@ -44,27 +47,27 @@ def test_shapes_and_dtypes(variant, num_samples):
     assert bool(torch.isfinite(out[keys.SAMPLES]).all())
 
 
-def test_unbatched_observation():
-    policy = make_policy(TINY, seed=0)
+def test_unbatched_observation(tiny):
+    policy = make_policy(tiny, seed=0)
     out = policy(observations(1)[0])
     assert out[keys.SAMPLES].shape == (2, 8, 14)
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
-def test_deterministic_given_the_noise(variant):
-    policy = make_policy({**TINY, "variant": variant}, seed=0)
+def test_deterministic_given_the_noise(variant, tiny):
+    policy = make_policy({**tiny, "variant": variant}, seed=0)
     obs = observations()
     first = policy(obs.clone())
     again = obs.clone()
     again[keys.NOISE_IN] = first[keys.NOISE]
     assert torch.equal(policy(again)[keys.SAMPLES], first[keys.SAMPLES])  # bit for bit
     # two policies from the same seed draw the same noises
-    assert torch.equal(make_policy({**TINY, "variant": variant}, seed=0)(obs.clone())[keys.SAMPLES], first[keys.SAMPLES])
+    assert torch.equal(make_policy({**tiny, "variant": variant}, seed=0)(obs.clone())[keys.SAMPLES], first[keys.SAMPLES])
 
 
 @pytest.mark.parametrize("num_samples", [1, 2, 4])
-def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
-    policy = make_policy({**TINY, "num_samples": num_samples}, seed=0)
+def test_prefix_runs_once_per_chunk_whatever_k(num_samples, tiny):
+    policy = make_policy({**tiny, "num_samples": num_samples}, seed=0)
     calls = []
     policy.encoder.register_forward_hook(lambda module, args, out: calls.append(1))
     for i in range(3):
@@ -72,8 +75,8 @@ def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
         assert len(calls) == i + 1
 
 
-def test_trajectories_differ_only_through_their_noise():
-    policy = make_policy({**TINY, "num_samples": 3}, seed=0)
+def test_trajectories_differ_only_through_their_noise(tiny):
+    policy = make_policy({**tiny, "num_samples": 3}, seed=0)
     obs = observations()
     z = torch.randn(3, 1, 8, 14).expand(3, 3, 8, 14).clone()
     same = obs.clone()
@@ -86,7 +89,7 @@ def test_trajectories_differ_only_through_their_noise():
     noise = out[keys.NOISE]
     assert (noise[:, 1:] - noise[:, :1]).std().item() == pytest.approx(0.1, rel=0.2)
     # one batched pass equals K separate passes with the same noises
-    single = make_policy({**TINY, "num_samples": 1}, seed=0)
+    single = make_policy({**tiny, "num_samples": 1}, seed=0)
     single.load_state_dict(policy.state_dict())
     for k in range(3):
         alone = obs.clone()
@@ -95,8 +98,8 @@ def test_trajectories_differ_only_through_their_noise():
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
-def test_gradients_reach_every_parameter(variant):
-    policy = make_policy({**TINY, "variant": variant}, seed=0)
+def test_gradients_reach_every_parameter(variant, tiny):
+    policy = make_policy({**tiny, "variant": variant}, seed=0)
     batch = observations(4)
     batch[keys.CHUNK] = torch.randn(4, 8, 14)
     FlowMatchingLoss(policy)(batch)["loss"].backward()
@@ -114,8 +117,8 @@ def padded_batch():
     return batch
 
 
-def test_padding_is_masked():
-    policy = make_policy(TINY, seed=0)
+def test_padding_is_masked(tiny):
+    policy = make_policy(tiny, seed=0)
     batch = padded_batch()
     loss = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
     a = loss(batch)["loss"]
@@ -124,8 +127,8 @@ def test_padding_is_masked():
     torch.testing.assert_close(a, b)
 
 
-def test_hold_padding_trains_the_held_last_action():
-    policy = make_policy(TINY, seed=0)
+def test_hold_padding_trains_the_held_last_action(tiny):
+    policy = make_policy(tiny, seed=0)
     batch = padded_batch()
     hold = FlowMatchingLoss(policy, padding="hold", generator=torch.Generator().manual_seed(0))(batch)["loss"]
     # the same as an unpadded chunk that holds its last valid action past the end
@@ -141,7 +144,7 @@ def test_hold_padding_trains_the_held_last_action():
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
-def test_overfits_a_tiny_dataset(variant):
+def test_overfits_a_tiny_dataset(variant, tiny):
     # 64 samples whose action chunks are a fixed function of the state: the flow-matching loss
     # can go to ~0 there, and must fall at least 10x
     torch.manual_seed(0)
@@ -151,7 +154,7 @@ def test_overfits_a_tiny_dataset(variant):
     actions = torch.tanh(data[keys.STATE] @ w).unsqueeze(1) * (1 + ramp)
     data[keys.CHUNK] = actions
     stats = compute_stats(actions)
-    policy = make_policy({**TINY, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), seed=0)
+    policy = make_policy({**tiny, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), seed=0)
     loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
     losses = []
@@ -166,8 +169,8 @@ def test_overfits_a_tiny_dataset(variant):
     assert end < start / 10, (start, end)
 
 
-def test_checkpoint_round_trip(tmp_path):
-    policy = make_policy({**TINY, "variant": "pi0", "normalization": "zscore"},
+def test_checkpoint_round_trip(tmp_path, tiny):
+    policy = make_policy({**tiny, "variant": "pi0", "normalization": "zscore"},
                          action_stats=compute_stats(torch.randn(100, 14) * 3 + 1), seed=0)
     path = save_policy(policy, tmp_path / "ckpt" / "policy.pt")
     restored = load_policy(path)
@@ -183,8 +186,9 @@ def test_checkpoint_round_trip(tmp_path):
 
 
 class TestBadInputs:
-    def setup_method(self):
-        self.policy = make_policy(TINY, seed=0)
+    @pytest.fixture(autouse=True)
+    def _policy(self, tiny):
+        self.policy = make_policy(tiny, seed=0)
 
     def test_missing_camera(self):
         obs = observations()
@@ -223,9 +227,9 @@ def test_spatial_softmax_finds_the_peak():
 
 
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
-def test_keypoint_tokens(variant, tmp_path):
-    policy = make_policy({**TINY, "variant": variant, "keypoints_per_view": 3}, seed=0)
-    plain = make_policy({**TINY, "variant": variant}, seed=0)
+def test_keypoint_tokens(variant, tmp_path, tiny):
+    policy = make_policy({**tiny, "variant": variant, "keypoints_per_view": 3}, seed=0)
+    plain = make_policy({**tiny, "variant": variant}, seed=0)
     assert policy.encoder.num_prefix_tokens == plain.encoder.num_prefix_tokens + 3 * len(keys.CAMERAS)
     out = policy(observations())
     assert out[keys.SAMPLES].shape == (3, 2, 8, 14)
@@ -260,8 +264,8 @@ def test_collector_runs_the_policy_in_front_of_the_gate():
     assert bool(((steps >= 1) & (steps <= 20)).all())
 
 
-def test_gate_after_the_policy_then_unnormalize():
-    policy = make_policy({**TINY, "normalization": "zscore"}, action_stats={
+def test_gate_after_the_policy_then_unnormalize(tiny):
+    policy = make_policy({**tiny, "normalization": "zscore"}, action_stats={
         "mean": torch.full((14,), 5.0), "std": torch.full((14,), 2.0), "q01": torch.zeros(14), "q99": torch.ones(14)}, seed=0)
     full = TensorDictSequential(policy, TDHDTransform(s_min=1, s_max=8), policy.unnormalizer())
     out = full(observations())
@@ -269,11 +273,11 @@ def test_gate_after_the_policy_then_unnormalize():
     assert out[keys.EXEC_LEN].shape == (3,)
 
 
-def test_tokenizer_is_the_suites():
-    assert make_policy(TINY).tokenizer.vocab == TOKENIZER.vocab
+def test_tokenizer_is_the_suites(tiny):
+    assert make_policy(tiny).tokenizer.vocab == TOKENIZER.vocab
 
 
-def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
+def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path, tiny):
     from torch import nn
 
     from tdhd_rl.envs.language import InstructionTokenizer
@@ -293,7 +297,7 @@ def test_custom_tokenizer_and_pretrained_stem_round_trip(tmp_path):
 
     tokenizer = InstructionTokenizer(["grab the suture needle", "cut the tissue"])
     stem = FrozenStem()
-    policy = make_policy({**TINY, "tokens_per_view": 4}, tokenizer=tokenizer, pretrained_stem=stem, seed=0)
+    policy = make_policy({**tiny, "tokens_per_view": 4}, tokenizer=tokenizer, pretrained_stem=stem, seed=0)
     obs = observations()
     obs[keys.INSTRUCTION] = NonTensorStack(*["cut the tissue"] * 3)
     policy(obs.clone())
@@ -310,12 +314,12 @@ def _draw_in_child(sampler, queue):
     queue.put(sampler.draw_noise(1, "cpu").numpy())
 
 
-def test_policy_crosses_into_a_spawned_process():
+def test_policy_crosses_into_a_spawned_process(tiny):
     # collector worker processes (MultiSyncCollector, spawn) receive the policy through
     # torch.multiprocessing; its noise generator must arrive with its state
     import torch.multiprocessing as mp
 
-    policy = make_policy(dict(TINY, num_samples=2), seed=3)
+    policy = make_policy(dict(tiny, num_samples=2), seed=3)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     child = ctx.Process(target=_draw_in_child, args=(policy.sampler, queue))

@@ -52,14 +52,13 @@ def test_keyframes_include_first_and_last():
     assert script.keyframe_indices(2, 6) == [0, 1]
 
 
-def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys):
+def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys, tiny_policy_config):
     from tdhd_rl.collect import run as collect
     from tdhd_rl.modules import make_policy, save_policy
 
     collect(dict(suite="needle", tasks=["needle_reach"], episodes_per_task=1, train_fraction=1.0, out_dir=str(tmp_path / "data"),
                  image_size=[16, 16], seed=0, max_attempts=3, workers=1))
-    tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
-                horizon=8, num_steps=2, delta_action_dims=(0, 1, 2), delta_state_dims=(12, 13, 14))
+    tiny = tiny_policy_config(tokens_per_view=16, delta_action_dims=(0, 1, 2), delta_state_dims=(12, 13, 14))
     ckpt = save_policy(make_policy(tiny, seed=0), tmp_path / "p.pt")
     script = load_script("open_loop_error")
     summary = script.main(["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train",

@@ -7,9 +7,10 @@ from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.modules import load_policy
 from tdhd_rl.train import Trainer
 from tdhd_rl import keys
+from tdhd_rl.testing import tiny_policy_config
 
-TINY = dict(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], width=32, expert_width=32, depth=2,
-            heads=2, head_dim=16, horizon=8, num_steps=4, tokens_per_view=4)
+TINY = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], num_steps=4)
+
 
 
 @pytest.fixture(scope="module")

@@ -12,4 +12,4 @@ hydra:
   sweeper:
     params:
       checkpoint: checkpoints/pi0_needle.pt
-      strategy: fixed_smax,tdhd_pi0_needle
+      strategy: fixed,tdhd_pi0_needle   # fixed: s = 25, Fixed s_max

@@ -1,10 +1,14 @@
 # @package _global_
 # Table II (ablation on execution strategies) on the tissue suite for the shipped tissue
-# checkpoint and its calibrated TDHD thresholds (make train-tissue):
-#   python -m tdhd_rl.evaluate +experiment=tissue_ablation ; python -m tdhd_rl.summarize multirun/<date>/<time>
-# fixed_s25 is Fixed s_max; Fixed s_best is the best of the sweep, picked by summarize.
+# checkpoint: the fixed-horizon sweep (strategy.s; s = 25 is Fixed s_max), then TDHD with its
+# calibrated thresholds into the same folder, then the tables:
+#   python -m tdhd_rl.evaluate +experiment=tissue_ablation hydra.sweep.dir=runs/tissue_ablation/fixed
+#   python -m tdhd_rl.evaluate env=tissue checkpoint=checkpoints/pi0_tissue.pt strategy=tdhd_pi0_tissue hydra.run.dir=runs/tissue_ablation/tdhd
+#   python -m tdhd_rl.summarize runs/tissue_ablation
+# Fixed s_best is the best of the sweep, picked by summarize.
 defaults:
   - override /env: tissue
+  - override /strategy: fixed
 
 checkpoint: checkpoints/pi0_tissue.pt
 episodes: 50
@@ -12,4 +16,4 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      strategy: fixed_s5,fixed_s10,fixed_s15,fixed_s20,fixed_s25,tdhd_pi0_tissue
+      strategy.s: 5,10,15,20,25

@@ -1,11 +1,8 @@
-# Trajectory Divergence Horizon Decision (the paper's safety gate).
-# s_max = 25 is the paper's; s_min = 5 is the smallest horizon of its fixed-s sweep.
-# theta_abs / r_thresh depend on the policy, eps and the action normalization: calibrate them
-# with tdhd_rl.transforms.calibrate_thresholds on held-out data (docs/tdhd.md).
-_target_: tdhd_rl.transforms.TDHDTransform
-theta_abs: 0.5
-r_thresh: 3.0
-s_min: 5
-s_max: 25
-xi: 1.0e-6
-num_samples: 2
+# Trajectory Divergence Horizon Decision (the paper's safety gate) with TDHD's documented
+# defaults (tdhd_rl.transforms.tdhd.DEFAULTS, through strategy/base_tdhd: theta_abs, r_thresh,
+# s_min, s_max, xi; num_samples: 2). theta_abs / r_thresh depend on the policy, eps and the action
+# normalization: calibrate them for a checkpoint (python -m tdhd_rl.calibrate, docs/tdhd.md),
+# which writes a strategy file like tdhd_pi0_needle.yaml. Override any, e.g. strategy.s_max=20.
+defaults:
+  - base_tdhd
+  - _self_

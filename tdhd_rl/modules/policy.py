@@ -193,7 +193,7 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
         "state_dict": policy.state_dict(),
         "extra": extra or {},
     }
-    with atomic_path(path) as tmp:
+    with atomic_path(path, suffix=".tmp") as tmp:
         torch.save(payload, tmp)
     return path
 

@@ -61,6 +61,18 @@ class StandInChunkPolicy(TensorDictModuleBase):
         if seed is not None:
             self.generator.manual_seed(seed)
 
+    def set_num_samples(self, num_samples: int) -> StandInChunkPolicy:
+        """Write ``num_samples`` sampled chunks from now on (what a strategy needs); returns self."""
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
+        self.num_samples = int(num_samples)
+        return self
+
+    def unnormalizer(self) -> None:
+        """None: the stand-in's chunks are already in the env's units (see
+        :func:`~tdhd_rl.transforms.execution_stack`)."""
+        return None
+
     def plan(self, tcp: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``[*B, H, 14]`` scripted chunk: move the left TCP to the target, then close the jaws."""
         H = self.horizon

@@ -1,8 +1,9 @@
 """Execution-horizon strategies and the chunk executor, as TorchRL transforms.
 
->>> from tdhd_rl.transforms import TDHDTransform, FixedHorizon, ChunkExecutor, select_horizon
+>>> from tdhd_rl.transforms import TDHDTransform, FixedHorizon, ChunkExecutor, select_horizon, execution_stack
 """
 from tdhd_rl.transforms.chunk_executor import ChunkExecutor
+from tdhd_rl.transforms.execution_stack import execution_stack, gated_policy
 from tdhd_rl.transforms.fixed_horizon import FixedHorizon
 from tdhd_rl.transforms.horizon_rule import (
     calibrate_thresholds,
@@ -23,6 +24,8 @@ __all__ = [
     "TDHDTransform",
     "UnnormalizeChunk",
     "calibrate_thresholds",
+    "execution_stack",
+    "gated_policy",
     "samples_divergence",
     "select_horizon",
     "tile_views",

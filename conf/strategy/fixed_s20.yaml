@@ -1,4 +1,0 @@
-# Fixed horizon s = 20 (the paper's sweep s in {5, 10, 15, 20, 25}).
-_target_: tdhd_rl.transforms.FixedHorizon
-s: 20
-num_samples: 1

@@ -1,4 +1,0 @@
-# Fixed horizon s = 25 (the paper's sweep s in {5, 10, 15, 20, 25}).
-_target_: tdhd_rl.transforms.FixedHorizon
-s: 25
-num_samples: 1

@@ -1,0 +1,255 @@
+"""Typed schemas of the Hydra apps' configs, registered in Hydra's ConfigStore.
+
+Each app's primary config (``conf/<app>.yaml``) names its schema first in its defaults list
+(``- evaluate_schema``), so Hydra checks every value's type while composing: ``episodes=abc``
+fails with ``Value 'abc' of type 'str' could not be converted to Integer ... full_key:
+episodes``, an unknown key fails too. The ranges (``episodes >= 1``, ``0 < quantile <= 1``) are
+checked by each schema's ``__post_init__``, which runs when the app calls :func:`checked` on its
+config (a Hydra ``DictConfig`` or a plain dict: the apps are callable as functions), with an
+error that names the key and the value. Checks that need more than the config (a checkpoint on
+disk, the tasks of a suite, the policy's image size) stay in the apps.
+
+The defaults here are the ones ``conf/<app>.yaml`` documents (``tests/test_config_schema.py``
+holds them equal). TDHD's defaults come from :data:`tdhd_rl.transforms.tdhd.DEFAULTS`, also for
+the strategy configs ``strategy/base_tdhd`` and ``strategy/base_fixed`` (``conf/strategy/tdhd.yaml``
+and ``fixed.yaml`` extend them).
+
+>>> cfg = checked(EvaluateConfig, {"checkpoint": "policy.pt", "episodes": 4})
+>>> cfg["episodes"], cfg["num_envs"]
+(4, 2)
+>>> checked(EvaluateConfig, {"episodes": 0})
+Traceback (most recent call last):
+...
+ValueError: episodes must be a positive integer, got 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, List, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+
+from tdhd_rl.transforms.tdhd import DEFAULTS as TDHD_DEFAULTS
+
+__all__ = ["CalibrateConfig", "CollectConfig", "DeployConfig", "EvaluateConfig", "TrainConfig", "checked", "register"]
+
+COLLECTORS = ("single", "multi_sync")
+LOGGERS = ("csv", "tensorboard")
+
+
+def _at_least(name: str, value: int, minimum: int) -> None:
+    if value < minimum:
+        kind = "positive" if minimum == 1 else "non-negative" if minimum == 0 else f">= {minimum}"
+        raise ValueError(f"{name} must be a {kind} integer, got {value!r}.")
+
+
+def _one_of(name: str, value: str, options: tuple[str, ...]) -> None:
+    if value not in options:
+        raise ValueError(f"{name} must be one of {options}, got {value!r}.")
+
+
+def checked(schema: type, cfg) -> dict:
+    """``cfg`` merged onto ``schema``: types checked (an error names the key and the value),
+    missing keys filled with the schema's defaults, ranges checked by ``__post_init__``.
+    Returns a plain, resolved dict."""
+    merged = OmegaConf.merge(OmegaConf.structured(schema), cfg)
+    OmegaConf.to_object(merged)  # builds the dataclass: runs __post_init__
+    return OmegaConf.to_container(merged, resolve=True)
+
+
+# -- evaluate ---------------------------------------------------------------------------------
+@dataclass
+class VideoConfig:
+    episodes: int = 2  #: multi-view GIFs of env 0's first episodes (0: none)
+    every: int = 2  #: keep every n-th control step
+    scale: int = 2  #: nearest-neighbour upscaling of the views
+
+    def __post_init__(self):
+        _at_least("video.episodes", self.episodes, 0)
+        _at_least("video.every", self.every, 1)
+        _at_least("video.scale", self.scale, 1)
+
+
+@dataclass
+class EvaluateConfig:
+    env: Any = None  #: the env group (conf/env/*.yaml)
+    strategy: Any = None  #: the strategy group (conf/strategy/*.yaml)
+    checkpoint: str = "runs/pi0_needle/policy.pt"
+    episodes: int = 50
+    num_envs: int = 2
+    parallel: bool = False
+    collector: str = "single"
+    chunks_per_batch: int = 8
+    seed: int = 1000
+    hold_steps: int = 1
+    threads: int = 2
+    out_dir: str = "."
+    video: VideoConfig = field(default_factory=VideoConfig)
+    strategy_name: Optional[str] = None  #: the conf/strategy choice; the app sets it from Hydra's choices
+
+    def __post_init__(self):
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector must be 'single' or 'multi_sync', got {self.collector!r}.")
+        for name in ("episodes", "num_envs", "chunks_per_batch", "threads"):
+            _at_least(name, getattr(self, name), 1)
+        _at_least("hold_steps", self.hold_steps, 0)
+
+
+# -- deploy -----------------------------------------------------------------------------------
+@dataclass
+class DeployConfig:
+    env: Any = None  #: the hardware env (conf/env/hardware.yaml)
+    strategy: Any = None
+    checkpoint: str = "checkpoints/pi0_needle.pt"
+    episodes: int = 1
+    hold_steps: int = 0
+    threads: int = 2
+    out_dir: str = "."
+
+    def __post_init__(self):
+        _at_least("episodes", self.episodes, 1)
+        _at_least("hold_steps", self.hold_steps, 0)
+        _at_least("threads", self.threads, 1)
+
+
+# -- collect ----------------------------------------------------------------------------------
+@dataclass
+class PerturbConfig:
+    rate: float = 0.0
+    scale: float = 0.003
+    start_steps: int = 0
+
+    def __post_init__(self):
+        if not 0.0 <= self.rate <= 1.0:
+            raise ValueError(f"perturb.rate must be in [0, 1], got {self.rate!r}.")
+        if not 0.0 <= self.scale <= 0.05:
+            raise ValueError(f"perturb.scale must be in [0, 0.05] m, got {self.scale!r}.")
+        _at_least("perturb.start_steps", self.start_steps, 0)
+
+
+@dataclass
+class TakeoverConfig:
+    checkpoint: Optional[str] = None
+    max_step: Any = 60  #: an integer, or one per task (checked against the tasks by the app)
+    execute: int = 10
+
+    def __post_init__(self):
+        _at_least("takeover.execute", self.execute, 1)
+
+
+@dataclass
+class CollectConfig:
+    suite: str = "needle"
+    tasks: Optional[List[str]] = None
+    episodes_per_task: int = 100
+    train_fraction: float = 0.8
+    out_dir: str = "data/${suite}"
+    image_size: List[int] = field(default_factory=lambda: [64, 64])
+    seed: int = 0
+    perturb: PerturbConfig = field(default_factory=PerturbConfig)
+    takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
+    max_attempts: int = 5
+    workers: int = 2
+    export_lerobot: Optional[str] = None
+
+    def __post_init__(self):
+        if not 1 <= self.episodes_per_task <= 1000:
+            raise ValueError(f"episodes_per_task must be an integer in [1, 1000], got {self.episodes_per_task!r}.")
+        if not 0.0 <= self.train_fraction <= 1.0:
+            raise ValueError(f"train_fraction must be in [0, 1], got {self.train_fraction!r}.")
+        _at_least("workers", self.workers, 1)
+        if not 1 <= self.max_attempts <= 10:
+            raise ValueError(f"max_attempts must be an integer in [1, 10], got {self.max_attempts!r}.")
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"image_size must be [height, width] in pixels, got {list(self.image_size)!r}.")
+
+
+# -- train ------------------------------------------------------------------------------------
+@dataclass
+class TrainConfig:
+    policy: Any = None  #: the policy group (conf/policy/*.yaml): PolicyConfig's fields
+    suite: str = "needle"
+    data_dir: Any = "data/${suite}"  #: a folder, or a list of folders pooled
+    tasks: Optional[List[str]] = None
+    out_dir: str = "runs/${policy.variant}_${suite}"
+    seed: int = 0
+    steps: int = 6000
+    batch_size: int = 64
+    lr: float = 3.0e-4
+    weight_decay: float = 1.0e-4
+    warmup_steps: int = 200
+    ema_decay: float = 0.999
+    eval_every: int = 500
+    ckpt_every: int = 500
+    log_every: int = 50
+    logger: str = "csv"
+    augment_shift: int = 4
+    padding: str = "mask"
+    stride: int = 1
+    storage: str = "memory"
+    init_from: Optional[str] = None
+    resume: bool = True
+    threads: int = 2
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride", "threads"):
+            _at_least(name, getattr(self, name), 1)
+        _at_least("warmup_steps", self.warmup_steps, 0)
+        if self.augment_shift < 0:
+            raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {self.augment_shift!r}.")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}.")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}.")
+        if self.logger not in LOGGERS:
+            raise ValueError(f"logger must be 'csv' or 'tensorboard', got {self.logger!r}.")
+        from tdhd_rl.modules.policy import PADDING_MODES
+
+        _one_of("padding", self.padding, PADDING_MODES)
+
+
+# -- calibrate --------------------------------------------------------------------------------
+@dataclass
+class CalibrateConfig:
+    checkpoint: str = "runs/pi0_needle/policy.pt"
+    suite: str = "needle"
+    data_dir: str = "data/${suite}"
+    tasks: Optional[List[str]] = None
+    split: str = "test"
+    observations: int = 1024
+    batch_size: int = 64
+    quantile: float = 0.95
+    s_min: int = TDHD_DEFAULTS["s_min"]
+    s_max: int = TDHD_DEFAULTS["s_max"]
+    xi: float = TDHD_DEFAULTS["xi"]
+    seed: int = 0
+    threads: int = 2
+    out: str = "tdhd_calibrated.yaml"
+    report_dir: Optional[str] = None
+
+    def __post_init__(self):
+        from tdhd_rl.transforms.horizon_rule import validate_rule_parameters
+
+        for name in ("observations", "batch_size", "threads"):
+            _at_least(name, getattr(self, name), 1)
+        if not 0.0 < self.quantile <= 1.0:
+            raise ValueError(f"quantile must be in (0, 1], got {self.quantile!r}.")
+        validate_rule_parameters(theta_abs=TDHD_DEFAULTS["theta_abs"], r_thresh=TDHD_DEFAULTS["r_thresh"],
+                                 s_min=self.s_min, s_max=self.s_max, xi=self.xi)
+
+
+def register() -> None:
+    """Store the schemas (``<app>_schema``) and the strategy bases in Hydra's ConfigStore."""
+    cs = ConfigStore.instance()
+    for name, schema in (("evaluate", EvaluateConfig), ("deploy", DeployConfig), ("collect", CollectConfig),
+                         ("train", TrainConfig), ("calibrate", CalibrateConfig)):
+        cs.store(name=f"{name}_schema", node=schema)
+    cs.store(group="strategy", name="base_tdhd",
+             node={"_target_": "tdhd_rl.transforms.TDHDTransform", **TDHD_DEFAULTS, "num_samples": 2})
+    # Fixed s_max: the whole horizon TDHD may execute; sweep strategy.s for the paper's s in {5, ..., 25}
+    cs.store(group="strategy", name="base_fixed",
+             node={"_target_": "tdhd_rl.transforms.FixedHorizon", "s": TDHD_DEFAULTS["s_max"], "num_samples": 1})
+
+
+register()
