@@ -76,3 +76,13 @@ def test_app_configs_compose_and_validate(name, overrides):
 
         PolicyConfig(**cfg["policy"])
         assert cfg["out_dir"] == f"runs/{cfg['policy']['variant']}_needle"
+
+
+def test_the_tdhd_doc_states_the_defaults():
+    import re
+
+    from tdhd_rl.transforms.tdhd import DEFAULTS
+
+    text = (Path(CONF).parent / "docs" / "tdhd.md").read_text()
+    table = dict(re.findall(r"^\| `(\w+)` \| ([^|]+?) \|", text, flags=re.M))
+    assert {k: float(table[k]) for k in DEFAULTS} == {k: float(v) for k, v in DEFAULTS.items()}

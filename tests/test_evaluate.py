@@ -248,3 +248,24 @@ def test_unknown_collector_is_named(tiny_checkpoint, tmp_path):
 
     with pytest.raises(ValueError, match="collector must be 'single' or 'multi_sync', got 'ray'"):
         evaluate(eval_cfg(tiny_checkpoint, tmp_path, "fixed", **S5, collector="ray"))
+
+
+def test_collector_batches_carry_no_policy_internals(tiny_checkpoint, tmp_path):
+    import torch
+
+    from tdhd_rl import keys
+    from tdhd_rl.evaluate import build, make_collector, validate
+    from tdhd_rl.modules import load_policy
+
+    cfg = validate(eval_cfg(tiny_checkpoint, tmp_path, "tdhd", **{"strategy.s_max": 10, "video.episodes": 0}))
+    policy = load_policy(cfg["checkpoint"]).eval()
+    strategy, makers = build(cfg, policy)
+    collector = make_collector(cfg, policy, strategy, makers)
+    assert policy.num_samples == strategy.num_samples == 2  # set by the execution stack
+    with torch.no_grad():
+        batch = next(iter(collector))
+    collector.shutdown()
+    # the prefix KV cache, its mask and the normalized state stay inside the policy
+    assert keys.POLICY not in batch.keys() and keys.POLICY not in batch["next"].keys()
+    assert not any(k[0] == keys.POLICY for k in batch.keys(True, True) if isinstance(k, tuple))
+    assert keys.SAMPLES in batch.keys(True) and keys.EXEC_REQUESTED in batch["next"].keys(True)

@@ -328,3 +328,12 @@ def test_policy_crosses_into_a_spawned_process(tiny):
     child.join(timeout=60)
     assert child.exitcode == 0
     torch.testing.assert_close(torch.from_numpy(noise), policy.sampler.draw_noise(1, "cpu"))  # the same next draw
+
+
+def test_encoder_internals_do_not_leave_the_policy(tiny):
+    policy = make_policy(tiny, seed=0)
+    out = policy(observations())
+    assert keys.POLICY not in out.keys() and set(keys.POLICY_INTERNALS).isdisjoint(out.keys(True, True))
+    assert {keys.SAMPLES, keys.NOISE, keys.CHUNK} <= set(out.keys(True, True))
+    # the encoder itself still writes them (FlowMatchingLoss reads them there)
+    assert set(keys.POLICY_INTERNALS) <= set(policy.encoder(observations()).keys(True, True))
