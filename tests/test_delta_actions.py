@@ -9,7 +9,10 @@ from tdhd_rl.envs import make_env
 from tdhd_rl.envs.surgical_env import ACTION_LAYOUT, STATE_LAYOUT
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
 from tdhd_rl.transforms import ChunkExecutor, FixedHorizon, UnnormalizeChunk
-from tests.test_policy import TINY, observations
+from tdhd_rl.testing import tiny_policy_config
+from tests.test_policy import observations
+
+TINY = tiny_policy_config(variant="pi05", num_steps=4, tokens_per_view=16)  # test_policy's tiny policy
 
 POS_ACTION = (0, 1, 2, 7, 8, 9)
 POS_STATE = (12, 13, 14, 18, 19, 20)

@@ -25,6 +25,9 @@ def test_every_key_constant_is_a_str_or_tuple_of_str():
         value = getattr(keys, name)
         if callable(value) or name == "CAMERAS":
             continue
+        if name == "POLICY_INTERNALS":  # a group of keys
+            assert all(isinstance(k, tuple) and all(isinstance(p, str) for p in k) for k in value), name
+            continue
         assert isinstance(value, str) or all(isinstance(p, str) for p in value), name
 
 

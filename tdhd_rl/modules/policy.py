@@ -33,8 +33,8 @@ class FlowMatchingPolicy(TensorDictSequential):
 
     Its output holds the input's entries plus the sampler's (``("vla_action", "samples")``,
     ``("vla_action", "noise")``, ``("vla_action", "chunk")``): the encoder's intermediates
-    (``keys.POLICY_INTERNALS``: the prefix KV cache, ~190 KB per env and chunk for the shipped
-    policy, its mask and the normalized state) are dropped (``selected_out_keys``), so they do
+    (``keys.POLICY_INTERNALS``: the prefix KV cache, its mask and the normalized state, ~130 KB
+    per env and chunk for the shipped policy) are dropped (``selected_out_keys``), so they do
     not ride through ``env.step``, a collector's batches or a replay buffer.
     :class:`FlowMatchingLoss` calls the encoder and the expert directly.
     """
