@@ -16,6 +16,7 @@ from tdhd_rl import keys
 from tdhd_rl.collect import run
 from tdhd_rl.data import CorruptEpisodeError, episode_from_rollout, is_complete, read_episode, write_episode
 from tdhd_rl.envs import make_env, make_expert
+from tests.test_policy import TOKENIZER
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -161,16 +162,11 @@ def test_policy_takeover_drives_then_hands_over_to_the_expert():
 
 
 @pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    from tdhd_rl.envs.tasks import instructions
-    from tdhd_rl.language import InstructionTokenizer
+def tiny_checkpoint(tmp_path_factory, tiny_policy_config):
     from tdhd_rl.modules import make_policy, save_policy
 
-    tiny = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2, head_dim=16,
-                horizon=8, num_steps=2, tokens_per_view=4, delta_action_dims=[0, 1, 2, 7, 8, 9],
-                delta_state_dims=[12, 13, 14, 18, 19, 20])
-    policy = make_policy(tiny, tokenizer=InstructionTokenizer(instructions()), seed=0)
-    return str(save_policy(policy, tmp_path_factory.mktemp("ckpt") / "policy.pt"))
+    tiny = tiny_policy_config(delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[12, 13, 14, 18, 19, 20])
+    return str(save_policy(make_policy(tiny, tokenizer=TOKENIZER, seed=0), tmp_path_factory.mktemp("ckpt") / "policy.pt"))
 
 
 def test_takeover_demonstrations_keep_only_the_experts_part(tmp_path, tiny_checkpoint):

@@ -14,12 +14,13 @@ from tdhd_rl.envs import make_env
 from tdhd_rl.envs.tasks import instructions
 from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
+from tdhd_rl.testing import tiny_policy_config
 from tdhd_rl.transforms import ChunkExecutor, TDHDTransform
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
-TINY = dict(image_size=(16, 16), stem_channels=(8, 16), width=32, expert_width=32, depth=2, heads=2,
-            head_dim=16, horizon=8, num_steps=4)
 STEPS = 250
+#: the tiny policy of these tests (test_delta_actions imports it)
+TINY = tiny_policy_config(variant="pi05", num_steps=4, tokens_per_view=16)
 INSTRUCTION = "move the left instrument to the needle midpoint"
 #: the tokenizer of the task suites' instructions (a policy takes its tokenizer: make_policy)
 TOKENIZER = InstructionTokenizer(instructions())
@@ -68,9 +69,11 @@ def test_deterministic_given_the_noise(variant):
 @pytest.mark.parametrize("num_samples", [1, 2, 4])
 def test_prefix_runs_once_per_chunk_whatever_k(num_samples):
     policy = make_policy({**TINY, "num_samples": num_samples}, tokenizer=TOKENIZER, seed=0)
+    calls = []
+    policy.encoder.register_forward_hook(lambda module, args, out: calls.append(1))
     for i in range(3):
         policy(observations())
-        assert policy.encoder.calls == i + 1
+        assert len(calls) == i + 1
 
 
 def test_trajectories_differ_only_through_their_noise():
@@ -334,3 +337,12 @@ def test_policy_crosses_into_a_spawned_process():
     child.join(timeout=60)
     assert child.exitcode == 0
     torch.testing.assert_close(torch.from_numpy(noise), policy.sampler.draw_noise(1, "cpu"))  # the same next draw
+
+
+def test_encoder_internals_do_not_leave_the_policy():
+    policy = make_policy(TINY, tokenizer=TOKENIZER, seed=0)
+    out = policy(observations())
+    assert keys.POLICY not in out.keys() and set(keys.POLICY_INTERNALS).isdisjoint(out.keys(True, True))
+    assert {keys.SAMPLES, keys.NOISE, keys.CHUNK} <= set(out.keys(True, True))
+    # the encoder itself still writes them (FlowMatchingLoss reads them there)
+    assert set(keys.POLICY_INTERNALS) <= set(policy.encoder(observations()).keys(True, True))

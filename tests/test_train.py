@@ -7,9 +7,10 @@ from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.modules import load_policy
 from tdhd_rl.train import Trainer
 from tdhd_rl import keys
+from tdhd_rl.testing import tiny_policy_config
 
-TINY = dict(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], width=32, expert_width=32, depth=2,
-            heads=2, head_dim=16, horizon=8, num_steps=4, tokens_per_view=4)
+TINY = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], num_steps=4)
+
 
 
 @pytest.fixture(scope="module")
@@ -123,6 +124,23 @@ def test_invalid_config_fails_before_work(data_dir, tmp_path, overrides, match):
     with pytest.raises(ValueError, match=match):
         Trainer(cfg(data_dir, tmp_path / "x", **overrides))
     assert not (tmp_path / "x").exists()
+
+
+def test_truncated_episode_is_named_with_what_to_do(data_dir, tmp_path):
+    import re
+    import shutil
+
+    from tdhd_rl.data import CorruptEpisodeError
+
+    copy = tmp_path / "demos"
+    shutil.copytree(data_dir, copy)
+    bad = copy / "needle_pick" / "episode_1.hdf5"
+    bad.write_bytes(bad.read_bytes()[:4096])  # a copy cut short
+    with pytest.raises(CorruptEpisodeError) as err:
+        Trainer(cfg(copy, tmp_path / "out"))
+    message = str(err.value)
+    assert str(bad) in message and "truncated" in message
+    assert "tdhd_rl.collect" in message and re.search(r"move it out|delete it", message)
 
 
 def test_missing_data_is_named(tmp_path):
