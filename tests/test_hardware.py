@@ -3,6 +3,7 @@ faults, cameras, pacing, recording, specs (docs/hardware.md)."""
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -500,3 +501,18 @@ def test_context_manager_stops_and_disconnects():
         driver = env.driver
         stops = driver.stops
     assert not driver.connected and driver.stops == stops + 1
+
+
+def test_an_episode_cut_short_by_the_recorder_does_not_trip_the_watchdog(tmp_path):
+    """record_episode(max_steps=k) below the env's own limit ends the episode cleanly: the time
+    spent writing the file (or an operator's pause) before the next reset is not a lost link."""
+    from tdhd_rl.envs.hardware.record import KeyboardTeleop, record_episode
+
+    env = make_sim_hardware_env("needle_reach", config={"watchdog_timeout": 0.05})
+    r, w = os.pipe()
+    os.write(w, b"dddd")
+    record_episode(env, KeyboardTeleop(r, step=0.002), tmp_path / "episode_0.hdf5", max_steps=3)
+    time.sleep(0.2)  # four watchdog periods without a command
+    assert env.estop.reason is None
+    env.reset()  # the next episode starts (an engaged e-stop would raise here)
+    env.close()

@@ -435,6 +435,15 @@ class HardwareDualArmEnv(EnvBase):
         return None
 
     # -- safety API ----------------------------------------------------------------------------------
+    def end_episode(self) -> None:
+        """End the episode here, before its time limit or success (a recorder or a rollout of
+        fewer steps): the arms keep their last command and the watchdog stands down until the
+        next ``reset()``, as at a done step. Without it the watchdog would take the pause after
+        the last step (writing the episode, an operator's break) for a lost link and latch the
+        e-stop."""
+        self._ended = True
+        self.watchdog.disarm()
+
     def emergency_stop(self, reason: str = "operator") -> None:
         """Stop the arms now and latch the e-stop."""
         self._ended = True

@@ -122,7 +122,10 @@ def record_episode(env, device: TeleopDevice, path: str | Path, *, max_steps: in
     """Run one episode of ``env`` (a :class:`HardwareDualArmEnv` with diagnostics) under
     ``device`` and write it atomically to ``path``. Returns the path."""
     steps = int(max_steps or env.max_steps)
-    rollout = env.rollout(steps, TeleopPolicy(device), break_when_any_done=True)
+    try:
+        rollout = env.rollout(steps, TeleopPolicy(device), break_when_any_done=True)
+    finally:
+        env.end_episode()  # max_steps may stop it short of done: the watchdog stands down
     episode = episode_from_rollout(rollout, env.stages)
     hw = rollout.get(("next", "hardware"), None)
     if hw is None:
