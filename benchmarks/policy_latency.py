@@ -1,11 +1,13 @@
-"""Latency per chunk of the flow-matching policy on this CPU, all in one run.
+"""Latency per chunk of the flow-matching policy on this CPU (or a GPU), all in one run.
 
-    python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2]
+    python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2] [--device cuda]
 
 (a) one sample (K = 1); (b) the TDHD pair (K = 2, one batch, shared prefix cache); (c) the naive
 pair (two full K = 1 passes, prefix recomputed); and the prefix encoder's and the Euler loop's
 shares of (a). Prints b/a and b/c next to the targets (b/a <= 1.25, b/c <= 0.65, b <= 40 ms on
-2 cores). Observations come from a real env reset at the policy's image size.
+2 cores). Observations come from a real env reset at the policy's image size. ``--device cuda``
+runs the policy on the GPU (the observation is copied there once; each timed call ends with
+``torch.cuda.synchronize()`` so the time is the kernels', not their launch).
 """
 from __future__ import annotations
 
@@ -24,13 +26,15 @@ from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules import make_policy
 
 
-def median_ms(fn, repeats: int) -> float:
+def median_ms(fn, repeats: int, sync=lambda: None) -> float:
     for _ in range(5):  # warm-up
         fn()
+    sync()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
+        sync()
         times.append(time.perf_counter() - start)
     return 1e3 * statistics.median(times)
 
@@ -41,7 +45,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the config's)")
+    parser.add_argument("--device", default="cpu", help="where the policy runs: cpu or cuda (cuda:0)")
     args = parser.parse_args(argv)
+    from tdhd_rl.config_schema import check_device
+
+    check_device(args.device, key="--device")
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     torch.set_num_threads(args.threads)
     overrides = {"variant": args.variant}
     if args.num_steps:
@@ -50,23 +60,26 @@ def main(argv=None) -> dict:
     single = make_policy({**overrides, "num_samples": 1}, tokenizer=tokenizer, seed=0).eval()
     pair = make_policy({**overrides, "num_samples": 2}, tokenizer=tokenizer, seed=0).eval()
     pair.load_state_dict(single.state_dict())
+    single.to(device), pair.to(device)
     cfg = single.config
     env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
-    obs = env.reset()
+    obs = env.reset().to(device)
     env.close()
 
     with torch.inference_mode():
-        a = median_ms(lambda: single(obs.clone()), args.repeats)
-        b = median_ms(lambda: pair(obs.clone()), args.repeats)
-        c = median_ms(lambda: (single(obs.clone()), single(obs.clone())), args.repeats)
-        prefix = median_ms(lambda: single.encoder(obs.clone()), args.repeats)
+        a = median_ms(lambda: single(obs.clone()), args.repeats, sync)
+        b = median_ms(lambda: pair(obs.clone()), args.repeats, sync)
+        c = median_ms(lambda: (single(obs.clone()), single(obs.clone())), args.repeats, sync)
+        prefix = median_ms(lambda: single.encoder(obs.clone()), args.repeats, sync)
         cached = single.encoder(obs.clone())
-        euler = median_ms(lambda: single.sampler(cached.clone()), args.repeats)
+        euler = median_ms(lambda: single.sampler(cached.clone()), args.repeats, sync)
 
     n_enc = sum(p.numel() for p in single.encoder.parameters())
     n_exp = sum(p.numel() for p in single.sampler.parameters())
     print(f"command: {' '.join([os.path.basename(sys.argv[0]), *(argv if argv is not None else sys.argv[1:])])}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if device.type == "cuda":
+        print(f"device: {device}, {torch.cuda.get_device_name(device)}")
     print(f"model: {cfg.variant}, prefix encoder {n_enc / 1e6:.2f} M params, action expert {n_exp / 1e6:.2f} M params "
           f"({n_enc / n_exp:.1f}x), {single.encoder.num_prefix_tokens} prefix tokens, H={cfg.horizon}, "
           f"{cfg.num_steps} Euler steps, views {cfg.image_size[0]}x{cfg.image_size[1]}")

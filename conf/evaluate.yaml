@@ -19,6 +19,7 @@ seed: 1000                  # evaluation seeds, disjoint from the demonstrations
 hold_steps: 1               # inference latency: the arm holds its last command this many control
                             # steps per replan (1 step = 33 ms >= the 18 ms K=2 chunk on 2 cores)
 threads: 2
+device: cpu                 # or cuda (cuda:0): the policy on the GPU; the envs and the execution stack stay on the CPU
 out_dir: ${hydra:runtime.output_dir}
 video:                      # multi-view GIFs of env 0's first episodes, in out_dir/videos
   episodes: 2               # 0: none

@@ -28,6 +28,7 @@ storage: memory            # or a folder for a disk-backed memmap storage
 init_from: null            # a policy.pt to fine-tune (its weights, statistics, vocabulary; same policy group)
 resume: true               # continue the run in out_dir if it has a checkpoint
 threads: 2
+device: cpu                # or cuda (cuda:0): policy, loss and batches on the GPU; sampling the data stays on the CPU
 hydra:
   job:
     chdir: false

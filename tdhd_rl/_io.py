@@ -11,7 +11,7 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_text_atomic"]
+__all__ = ["atomic_path", "on_cpu", "write_text_atomic"]
 
 
 def _umask() -> int:
@@ -56,3 +56,26 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     """Write ``text`` to ``path`` atomically (:func:`atomic_path`)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def on_cpu(obj):
+    """``obj`` (a state dict, or dicts / lists / tuples of tensors and plain values) with every
+    tensor moved to the CPU: what a checkpoint holds, so that a GPU-trained one loads on a
+    machine without a GPU. CPU tensors are returned as they are.
+
+    >>> import torch
+    >>> on_cpu({"w": torch.ones(2), "step": 3, "groups": [{"lr": 0.1}]})["w"].device
+    device(type='cpu')
+    """
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        out = type(obj)((k, on_cpu(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # a module's state_dict: the versions load_state_dict reads
+            out._metadata = obj._metadata
+        return out
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(on_cpu(v) for v in obj)
+    return obj

@@ -32,7 +32,7 @@ from omegaconf import OmegaConf
 
 from tdhd_rl.transforms.tdhd import DEFAULTS as TDHD_DEFAULTS
 
-__all__ = ["CalibrateConfig", "CollectConfig", "DeployConfig", "EvaluateConfig", "TrainConfig", "checked", "register"]
+__all__ = ["CalibrateConfig", "check_device", "CollectConfig", "DeployConfig", "EvaluateConfig", "TrainConfig", "checked", "register"]
 
 COLLECTORS = ("single", "multi_sync")
 LOGGERS = ("csv", "tensorboard")
@@ -47,6 +47,22 @@ def _at_least(name: str, value: int, minimum: int) -> None:
 def _one_of(name: str, value: str, options: tuple[str, ...]) -> None:
     if value not in options:
         raise ValueError(f"{name} must be one of {options}, got {value!r}.")
+
+
+def check_device(value: str, *, key: str = "device") -> None:
+    """``value`` names a torch device this machine has: ``cpu``, or ``cuda`` / ``cuda:<index>``
+    with a CUDA build of torch and a GPU (the paths tested; the envs always step on the CPU)."""
+    import torch
+
+    try:
+        device = torch.device(value)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"{key} must name a torch device ('cpu', 'cuda', 'cuda:0'), got {value!r}.") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{key} must be 'cpu' or a cuda device ('cuda', 'cuda:0'), got {value!r}.")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{key}={value!r} but torch.cuda.is_available() is False: install a CUDA build of torch "
+                         f"(make test TORCH_SPEC=...) or set {key}=cpu.")
 
 
 def checked(schema: type, cfg) -> dict:
@@ -84,6 +100,7 @@ class EvaluateConfig:
     seed: int = 1000
     hold_steps: int = 1
     threads: int = 2
+    device: str = "cpu"  #: where the policy runs (the envs and the execution stack stay on the CPU)
     out_dir: str = "."
     video: VideoConfig = field(default_factory=VideoConfig)
     strategy_name: Optional[str] = None  #: the conf/strategy choice; the app sets it from Hydra's choices
@@ -94,6 +111,7 @@ class EvaluateConfig:
         for name in ("episodes", "num_envs", "chunks_per_batch", "threads"):
             _at_least(name, getattr(self, name), 1)
         _at_least("hold_steps", self.hold_steps, 0)
+        check_device(self.device)
 
 
 # -- deploy -----------------------------------------------------------------------------------
@@ -191,6 +209,7 @@ class TrainConfig:
     init_from: Optional[str] = None
     resume: bool = True
     threads: int = 2
+    device: str = "cpu"  #: where the policy, the loss and each batch live (sampling stays on the CPU)
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride", "threads"):
@@ -207,6 +226,7 @@ class TrainConfig:
         from tdhd_rl.modules.policy import PADDING_MODES
 
         _one_of("padding", self.padding, PADDING_MODES)
+        check_device(self.device)
 
 
 # -- calibrate --------------------------------------------------------------------------------

@@ -5,6 +5,11 @@ execution stack (:func:`~tdhd_rl.transforms.execution_stack`: executor, unnormal
 in the env. The config is checked against :class:`~tdhd_rl.config_schema.EvaluateConfig`. Every finished episode's stage successes
 (hierarchical), steps and chunks are recorded; the paper's rates with Wilson 95% intervals, the
 mean executed length per stage, and the per-chunk record are written to ``out_dir``.
+
+``device=cuda`` runs the policy on the GPU; the envs (PyBullet) and the execution stack stay on
+the CPU (:data:`ENV_DEVICE`). The collector moves each observation to the policy's device and
+the policy's output back (its ``policy_device`` / ``env_device``), and stores the batches on the
+CPU.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ from tdhd_rl.modules import load_policy
 from tdhd_rl.transforms import MultiViewVideo, execution_stack
 
 log = logging.getLogger(__name__)
+ENV_DEVICE = torch.device("cpu")  #: where the envs, the execution stack and the collected batches are
 
 
 def validate(cfg) -> dict:
@@ -85,7 +91,9 @@ def build(cfg: dict, policy):
 def make_collector(cfg: dict, policy, strategy, makers):
     """``Collector`` over one batched env (``SerialEnv``, or ``ParallelEnv`` with ``parallel``), or
     ``MultiSyncCollector`` with one worker process per env (``collector=multi_sync``). Either way
-    a batch reshapes to ``[env, chunk]``."""
+    a batch reshapes to ``[env, chunk]``. The policy runs on ``cfg["device"]``, the envs on
+    :data:`ENV_DEVICE`; the batches are stored there."""
+    devices = dict(policy_device=torch.device(cfg.get("device", "cpu")), env_device=ENV_DEVICE, storing_device=ENV_DEVICE)
     n_envs, frames = cfg["num_envs"], cfg["num_envs"] * cfg["chunks_per_batch"]
     if cfg.get("collector", "single") == "multi_sync":
         threads = max(1, int(cfg["threads"]) // n_envs)
@@ -98,17 +106,16 @@ def make_collector(cfg: dict, policy, strategy, makers):
             for maker in makers
         ]
         return MultiSyncCollector(workers, policy, frames_per_batch=frames, total_frames=-1, cat_results="stack",
-                                  num_sub_threads=threads,
-                                  auto_register_policy_transforms=False)
+                                  num_sub_threads=threads, auto_register_policy_transforms=False, **devices)
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
     env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
-    return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False)
+    return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False, **devices)
 
 
 def evaluate(cfg) -> dict:
     cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
-    policy = load_policy(cfg["checkpoint"]).eval()
+    policy = load_policy(cfg["checkpoint"]).eval().to(cfg["device"])
     cfg = {**cfg, "policy_variant": policy.config.variant}
     strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy
     stages = TASKS[cfg["env"]["name"]].stages  # in the suite's order

@@ -3,7 +3,10 @@
 Reads the train split of the HDF5 demonstrations, computes normalization statistics once (they
 go into the checkpoint), trains with AdamW and an EMA of the weights, reports a validation loss
 on the test split, logs with torchrl's CSV logger, writes atomic checkpoints, and resumes the
-same run (same data order, same noise) from its last checkpoint.
+same run (same data order, same noise) from its last checkpoint. ``device=cuda`` puts the
+policy, the loss and each batch on the GPU; the replay buffer is sampled and augmented on the
+CPU, and the noise is drawn there too (CPU generators), so the checkpoints hold CPU tensors and
+a run resumes on either device.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from tdhd_rl import keys
-from tdhd_rl._io import atomic_path
+from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.language import InstructionTokenizer
@@ -87,6 +90,7 @@ class Trainer:
         self.out = Path(cfg["out_dir"])
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(int(cfg["threads"]))
+        self.device = torch.device(cfg["device"])
         policy_cfg = dict(cfg["policy"])
         horizon = int(policy_cfg.get("horizon", 50))
         self.train_set = EpisodeDataset(episode_files(cfg["data_dir"], cfg["tasks"], "train"), horizon, storage=cfg["storage"], stride=cfg["stride"])
@@ -112,6 +116,7 @@ class Trainer:
                 tokenizer=InstructionTokenizer(texts),
                 seed=cfg["seed"],
             )
+        self.policy.to(self.device)
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         self.data_gen = torch.Generator().manual_seed(cfg["seed"])
@@ -123,7 +128,8 @@ class Trainer:
 
     # -- checkpoints --------------------------------------------------------------------------
     def _state(self) -> dict:
-        return {
+        # CPU tensors: a checkpoint written on a GPU resumes (and its policy loads) on a CPU
+        return on_cpu({
             "step": self.step,
             "policy": self.policy.state_dict(),
             "ema": self.ema.state_dict(),
@@ -131,7 +137,7 @@ class Trainer:
             "data_gen": self.data_gen.get_state(),
             "loss_gen": self.loss.generator.get_state(),
             "config": OmegaConf.to_yaml(OmegaConf.create(self.cfg)),
-        }
+        })
 
     def save(self) -> None:
         _save_atomic(self._state(), self.out / CHECKPOINT)
@@ -169,7 +175,7 @@ class Trainer:
         loss = FlowMatchingLoss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
         total, count = 0.0, 0
         for batch in self.test_set.batches(self.cfg["batch_size"]):
-            total += loss(batch)["loss"].item() * batch.shape[0]
+            total += loss(batch.to(self.device, non_blocking=True))["loss"].item() * batch.shape[0]
             count += batch.shape[0]
         return total / count
 
@@ -186,7 +192,7 @@ class Trainer:
             for cam in keys.CAMERAS:
                 if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
                     batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
-            loss = self.loss(batch)["loss"]
+            loss = self.loss(batch.to(self.device, non_blocking=True))["loss"]
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), 1.0)

@@ -1,6 +1,8 @@
 """The full flow-matching VLA policy, its training loss, and checkpoints."""
 from __future__ import annotations
 
+import copy
+
 from pathlib import Path
 
 import torch
@@ -15,7 +17,7 @@ from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer
 from tdhd_rl.modules.prefix_encoder import PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler
-from tdhd_rl._io import atomic_path
+from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl._validation import check_int
 
 __all__ = ["PADDING_MODES", "FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
@@ -80,11 +82,15 @@ class FlowMatchingPolicy(TensorDictSequential):
         return self
 
     def unnormalizer(self, **kwargs):
-        """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with this policy's action statistics
-        and action frame (relative dims are made absolute against the observed state)."""
+        """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with a copy of this policy's action
+        statistics and action frame (relative dims are made absolute against the observed state).
+
+        A copy, not the policy's own modules: the unnormalizer runs in the env's execution stack,
+        on the env's device, so moving the policy to a GPU (or ``TransformedEnv`` moving the stack
+        to the env's device) must not move the other."""
         from tdhd_rl.transforms.unnormalize import UnnormalizeChunk
 
-        return UnnormalizeChunk(self.action_normalizer, action_frame=self.action_frame, **kwargs)
+        return UnnormalizeChunk(copy.deepcopy(self.action_normalizer), action_frame=copy.deepcopy(self.action_frame), **kwargs)
 
 
 def make_policy(
@@ -190,15 +196,16 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
     """Write config, tokenizer vocabulary, normalization stats and weights (atomically).
 
     The file holds tensors, numbers, strings, lists and dicts only, so :func:`load_policy` reads
-    it with ``torch.load(weights_only=True)``: no arbitrary pickle on load."""
+    it with ``torch.load(weights_only=True)``: no arbitrary pickle on load. Its tensors are on
+    the CPU whatever device the policy is on, so a GPU-trained policy loads anywhere."""
     path = Path(path)
     payload = {
         "format": "tdhd_rl.policy/1",
         "config": policy.config.to_dict(),
         "tokenizer": {"words": list(policy.tokenizer.words), "length": policy.tokenizer.length},
-        "action_stats": policy.action_normalizer.stats(),
-        "state_stats": policy.encoder.state_normalizer.stats(),
-        "state_dict": policy.state_dict(),
+        "action_stats": on_cpu(policy.action_normalizer.stats()),
+        "state_stats": on_cpu(policy.encoder.state_normalizer.stats()),
+        "state_dict": on_cpu(policy.state_dict()),
         "extra": extra or {},
     }
     with atomic_path(path, suffix=".tmp") as tmp:
