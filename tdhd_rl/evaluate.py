@@ -105,8 +105,13 @@ def make_collector(cfg: dict, policy, strategy, makers):
                               threads=threads)
             for maker in makers
         ]
+        # policy_device only: with storing_device set as well (alone or with env_device), torchrl 0.15's
+        # MultiSyncCollector never delivers its first batch (tests/test_evaluate.py's multi_sync
+        # test hangs); its workers' envs are on the CPU by construction, and the loop below
+        # brings each batch to ENV_DEVICE
         return MultiSyncCollector(workers, policy, frames_per_batch=frames, total_frames=-1, cat_results="stack",
-                                  num_sub_threads=threads, auto_register_policy_transforms=False, **devices)
+                                  num_sub_threads=threads, auto_register_policy_transforms=False,
+                                  policy_device=devices["policy_device"])
     base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
     env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
     return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False, **devices)
@@ -134,7 +139,7 @@ def evaluate(cfg) -> dict:
     bar = tqdm(total=cfg["episodes"], desc=f"evaluating {strategy!r}", unit="episode")
     with torch.no_grad():
         for batch in collector:
-            batch = batch.reshape(n_envs, -1)  # [env, chunk] in time order per env
+            batch = batch.to(ENV_DEVICE).reshape(n_envs, -1)  # [env, chunk] in time order per env
             for t in range(batch.shape[1]):
                 for e in range(n_envs):
                     step, run = batch[e, t], running[e]
