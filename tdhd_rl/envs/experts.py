@@ -54,13 +54,13 @@ class ScriptedExpert(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if batch else tensordict.unsqueeze(0)
-        priv_all = flat.get(keys.PRIVILEGED).cpu()
-        actions = []
-        for i in range(flat.shape[0]):
-            priv = {n: priv_all[i].get(n).numpy() for n in self.names}
-            priv["stage_id"] = priv_all[i].get("stage_id").numpy()
-            actions.append(suite_expert_action(priv))
+        priv_all = tensordict.get(keys.PRIVILEGED)
+        n_envs = batch.numel()
+        arrays = {}  # one [n_envs, ...] array per entry (no per-env tensordict indexing)
+        for n in [*self.names, "stage_id"]:
+            t = priv_all.get(n)
+            arrays[n] = t.reshape(n_envs, *t.shape[len(batch):]).cpu().numpy()
+        actions = [suite_expert_action({n: a[i] for n, a in arrays.items()}) for i in range(n_envs)]
         action = torch.as_tensor(np.stack(actions)).reshape(*batch, 14)
         tensordict.set(keys.ACTION, action.to(tensordict.device) if tensordict.device else action)
         return tensordict

@@ -1,5 +1,12 @@
-"""Small rigid-body helpers on numpy arrays (quaternions are ``[x, y, z, w]``, as in PyBullet)."""
+"""Small rigid-body helpers on numpy arrays (quaternions are ``[x, y, z, w]``, as in PyBullet).
+
+The env calls these thousands of times per episode on 3- and 4-vectors, where numpy's per-call
+overhead is most of the cost: the hot ones (:func:`quat_mul`, :func:`quat_to_matrix`,
+:func:`quat_rotate`, :func:`rotvec_from_quat`) work on Python floats and return arrays.
+"""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -20,8 +27,8 @@ __all__ = [
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
+    ax, ay, az, aw = (float(v) for v in a)
+    bx, by, bz, bw = (float(v) for v in b)
     return np.array([
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
@@ -34,13 +41,23 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
     return np.array([-q[0], -q[1], -q[2], q[3]])
 
 
+def _unit(q) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return x / n, y / n, z / n, w / n
+
+
+def _matrix_rows(q) -> tuple[tuple[float, ...], ...]:
+    x, y, z, w = _unit(q)
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
+        (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
+        (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+    )
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(_matrix_rows(q))
 
 
 def quat_from_matrix(m: np.ndarray) -> np.ndarray:
@@ -62,7 +79,9 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return quat_to_matrix(q) @ np.asarray(v, dtype=float)
+    (a, b, c), (d, e, f), (g, h, i) = _matrix_rows(q)
+    x, y, z = (float(t) for t in v)
+    return np.array([a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z])
 
 
 def quat_from_rotvec(r: np.ndarray) -> np.ndarray:
@@ -75,14 +94,14 @@ def quat_from_rotvec(r: np.ndarray) -> np.ndarray:
 
 
 def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    if q[3] < 0:  # shortest rotation: angle in [0, pi]
-        q = -q
-    s = np.linalg.norm(q[:3])
+    x, y, z, w = _unit(q)
+    if w < 0:  # shortest rotation: angle in [0, pi]
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
-        return 2.0 * q[:3]
-    angle = 2.0 * np.arctan2(s, q[3])
-    return q[:3] / s * angle
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])
+    k = 2.0 * math.atan2(s, w) / s
+    return np.array([x * k, y * k, z * k])
 
 
 #: Reference orientation of an instrument pointing straight down (tool z = world -z, tool x =
@@ -112,10 +131,11 @@ def limit_rotation(current: np.ndarray, target: np.ndarray, max_angle: float) ->
 
 def convex_hull_contains(points: np.ndarray, query: np.ndarray, tol: float = 0.0) -> bool:
     """Whether the 2-D ``query`` lies inside the convex hull of ``points`` ``[N, 2]``."""
-    pts = np.unique(np.round(np.asarray(points, dtype=float), 12), axis=0)
+    # Andrew's monotone chain on Python floats (a few dozen points: numpy per-element access
+    # would cost more than the whole hull)
+    pts = sorted(set(map(tuple, np.round(np.asarray(points, dtype=float), 12).tolist())))
     if len(pts) < 3:
         return False
-    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
 
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
@@ -125,17 +145,17 @@ def convex_hull_contains(points: np.ndarray, query: np.ndarray, tol: float = 0.0
         while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
             lower.pop()
         lower.append(p)
-    for p in pts[::-1]:
+    for p in reversed(pts):
         while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
             upper.pop()
         upper.append(p)
-    hull = np.array(lower[:-1] + upper[:-1])
+    hull = lower[:-1] + upper[:-1]
     if len(hull) < 3:
         return False
-    for i in range(len(hull)):
-        a, b = hull[i], hull[(i + 1) % len(hull)]
-        edge = b - a
+    q = (float(query[0]), float(query[1]))
+    for i, a in enumerate(hull):
+        b = hull[(i + 1) % len(hull)]
         # inside = left of every counter-clockwise edge (within tol, in length units)
-        if cross(a, b, query) < -tol * np.linalg.norm(edge):
+        if cross(a, b, q) < -tol * math.hypot(b[0] - a[0], b[1] - a[1]):
             return False
     return True

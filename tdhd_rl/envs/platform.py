@@ -35,6 +35,10 @@ class SceneConfig:
     image_size: tuple[int, int] = (64, 64)  #: (height, width) of every camera
     control_hz: float = 30.0
     physics_hz: float = 240.0
+    solver_iterations: int = 50  #: Bullet's constraint-solver iterations per physics step
+    #: iterations of Bullet's IK per arm and control step, warm-started from the measured joints
+    #: (each control step re-solves from where the arm is, so the loop converges across steps)
+    ik_iterations: int = 10
     #: world positions of the arm bases; the left arm faces +x, the right arm faces -x
     base_offset: float = 0.40
     phantom_size: tuple[float, float, float] = (0.16, 0.16, 0.02)

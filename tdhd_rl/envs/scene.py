@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import math
 import os
 import sys
@@ -23,7 +24,7 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
-from tdhd_rl.envs.geometry import convex_hull_contains, limit_rotation, quat_rotate, quat_to_matrix, tool_quat
+from tdhd_rl.envs.geometry import convex_hull_contains, limit_rotation, quat_to_matrix, tool_quat
 from tdhd_rl.envs.platform import ARMS, HOME_TCP, JAW_LIMIT, SceneConfig, tool_axis, tool_orientation
 
 _libc = ctypes.CDLL(None)
@@ -50,9 +51,82 @@ def _silence_stdout():
 
 
 __all__ = [
-    "ARMS", "ASSET", "JAW_LIMIT", "PlatformScene", "SIM_SCALE", "SceneConfig", "shape_tcp_command", "tool_axis",
-    "tool_orientation",
+    "ARMS", "ASSET", "JAW_LIMIT", "PlatformScene", "SIM_SCALE", "SceneConfig", "VersionedClient", "shape_tcp_command",
+    "tool_axis", "tool_orientation", "world_read",
 ]
+
+
+class VersionedClient(bullet_client.BulletClient):
+    """A ``BulletClient`` that counts the calls that may change the world.
+
+    :attr:`version` goes up on every call except the pure reads in :attr:`READS` (queries of
+    poses, joint states, contacts, shapes and meshes, camera images and the transform math), so
+    a read made twice with no change in between (:func:`world_read`) need not reach Bullet
+    again. Bound functions are kept on the instance after the first look-up (the base class
+    builds a ``functools.partial`` on every attribute access).
+    """
+
+    READS = frozenset({
+        "getLinkState", "getLinkStates", "getJointState", "getJointStates", "getJointStatesMultiDof",
+        "getBasePositionAndOrientation", "getBaseVelocity", "getContactPoints", "getClosestPoints",
+        "getCollisionShapeData", "getVisualShapeData", "getMeshData", "getAABB", "getNumJoints", "getJointInfo",
+        "getBodyInfo", "getNumBodies", "getBodyUniqueId", "getDynamicsInfo", "getNumConstraints",
+        "getConstraintInfo", "getConstraintState", "getCameraImage", "computeViewMatrix",
+        "computeProjectionMatrixFOV", "getQuaternionFromEuler", "getEulerFromQuaternion", "getMatrixFromQuaternion",
+        "getQuaternionFromAxisAngle", "getAxisAngleFromQuaternion", "getDifferenceQuaternion", "multiplyTransforms",
+        "invertTransform", "getAPIVersion", "getConnectionInfo", "isConnected",
+    })
+
+    def __init__(self, *args, **kwargs):
+        self.version = 0
+        super().__init__(*args, **kwargs)
+
+    def __getattr__(self, name):
+        attribute = super().__getattr__(name)
+        if not callable(attribute) or name == "disconnect":  # disconnect resets the client id
+            return attribute
+        if name not in self.READS:
+            call = attribute
+
+            @functools.wraps(call)
+            def attribute(*args, **kwargs):
+                self.version += 1
+                return call(*args, **kwargs)
+
+        self.__dict__[name] = attribute
+        return attribute
+
+
+def _copied(value):
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, tuple):
+        return tuple(_copied(v) for v in value)
+    return value
+
+
+def world_read(method):
+    """Memoize a scene query until the world next changes (:attr:`VersionedClient.version`).
+
+    For methods whose result depends on the simulation state and hashable arguments only;
+    every call returns a fresh copy of the arrays, so callers may modify what they get.
+    """
+    name = method.__name__
+
+    @functools.wraps(method)
+    def read(self, *args):
+        memo = self._reads
+        if memo.get(None) != self.client.version:
+            memo.clear()
+            memo[None] = self.client.version
+        key = (name, *args)
+        try:
+            value = memo[key]
+        except KeyError:
+            value = memo[key] = method(self, *args)
+        return _copied(value)
+
+    return read
 
 SIM_SCALE = 5.0
 ASSET = Path(__file__).parent / "assets" / "rm65_instrument.urdf"
@@ -63,6 +137,8 @@ JAW_JOINTS = ("jaw1_joint", "jaw2_joint")
 # IK seed: tool 20 deg from vertical over the centre with the bases 0.40 m out, elbow up
 # (tests/test_arm_asset.py); the scene solves its own home pose from it.
 IK_SEED = (0.0, 0.2845, 1.4967, 0.0, 1.0113, -1.5708)
+#: the eight corners of a unit box, as signs of its half extents (x slowest)
+_BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
 
 
 class PlatformScene:
@@ -84,7 +160,8 @@ class PlatformScene:
     def __init__(self, config: SceneConfig | None = None):
         self.cfg = config or SceneConfig()
         with _silence_stdout():
-            self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+            self.client = VersionedClient(connection_mode=p.DIRECT)
+        self._reads: dict = {}
         self._homes: dict[str, list[float]] = {}
         self._build()
         self.camera_jitter = 0.0
@@ -105,7 +182,7 @@ class PlatformScene:
         c.resetSimulation()
         c.setTimeStep(1.0 / cfg.physics_hz)
         c.setGravity(0, 0, -9.81 * SIM_SCALE)
-        c.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1)
+        c.setPhysicsEngineParameter(numSolverIterations=cfg.solver_iterations, deterministicOverlappingPairs=1)
 
     def _build_phantom(self) -> None:
         """The pad (a compliant rigid box) and the table."""
@@ -216,19 +293,23 @@ class PlatformScene:
         pos, quat = c.getBasePositionAndOrientation(self.phantom)
         c.resetBasePositionAndOrientation(self.phantom, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
 
+    @world_read
     def tcp_pose(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         arm = self.arms[side]
         state = self.client.getLinkState(arm["body"], arm["tcp"], computeForwardKinematics=True)
         return np.array(state[4]) / SIM_SCALE, np.array(state[5])
 
+    @world_read
     def jaw_angles(self, side: str) -> np.ndarray:
         arm = self.arms[side]
         return np.array([s[0] for s in self.client.getJointStates(arm["body"], arm["jaw_joints"])])
 
+    @world_read
     def arm_joints(self, side: str) -> np.ndarray:
         arm = self.arms[side]
         return np.array([s[0] for s in self.client.getJointStates(arm["body"], arm["arm_joints"])])
 
+    @world_read
     def jaw_footprint(self, side: str) -> np.ndarray:
         """``[16, 3]`` world corners of both jaw boxes (true scale)."""
         c, arm = self.client, self.arms[side]
@@ -236,20 +317,17 @@ class PlatformScene:
         for jaw in arm["jaws"]:
             shape = c.getCollisionShapeData(arm["body"], jaw)[0]
             half = np.array(shape[3]) / 2.0  # box dimensions (already scaled)
-            local_pos, local_quat = np.array(shape[5]), np.array(shape[6])
             # the collision frame is given relative to the link's centre-of-mass frame
             st = c.getLinkState(arm["body"], jaw, computeForwardKinematics=True)
-            frame_pos, frame_quat = c.multiplyTransforms(st[0], st[1], local_pos, local_quat)
-            for sx in (-1, 1):
-                for sy in (-1, 1):
-                    for sz in (-1, 1):
-                        corners.append(np.array(frame_pos) + quat_rotate(np.array(frame_quat), half * [sx, sy, sz]))
-        return np.array(corners) / SIM_SCALE
+            frame_pos, frame_quat = c.multiplyTransforms(st[0], st[1], shape[5], shape[6])
+            corners.append(np.array(frame_pos) + (_BOX_SIGNS * half) @ quat_to_matrix(frame_quat).T)
+        return np.concatenate(corners) / SIM_SCALE
 
     def midpoint_in_jaw_projection(self, side: str, point: np.ndarray) -> bool:
         """Whether ``point`` lies inside the projection of the two jaws onto the phantom plane."""
         return convex_hull_contains(self.jaw_footprint(side)[:, :2], point[:2])
 
+    @world_read
     def jaw_contacts(self, side: str) -> tuple[bool, bool]:
         c, arm = self.client, self.arms[side]
         return tuple(
@@ -285,7 +363,7 @@ class PlatformScene:
             arm["body"], arm["tcp"], (np.asarray(pos, dtype=float) * SIM_SCALE).tolist(), np.asarray(quat, dtype=float).tolist(),
             lowerLimits=lower + [0.0, 0.0], upperLimits=upper + [JAW_LIMIT, JAW_LIMIT],
             jointRanges=[u - l for l, u in zip(lower, upper)] + [JAW_LIMIT] * 2,
-            restPoses=list(arm["home"]) + [0.0, 0.0], maxNumIterations=40, residualThreshold=1e-6,
+            restPoses=list(arm["home"]) + [0.0, 0.0], maxNumIterations=self.cfg.ik_iterations, residualThreshold=1e-6,
         )
         index = {j: i for i, j in enumerate(arm["movable"])}
         return [solution[index[j]] for j in arm["arm_joints"]]

@@ -171,26 +171,32 @@ class SurgicalEnv(EnvBase):
         joint = np.concatenate([scene.arm_joints(s) for s in ARMS])
         tcp = np.concatenate([np.concatenate([p, tool_rotvec(q)]) for p, q in (scene.tcp_pose(s) for s in ARMS)])
         instrument = np.concatenate([scene.jaw_angles(s) for s in ARMS])
-        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-        text = self.instructions[min(self._stage, len(self.stages) - 1)]
+        # one float32 conversion for the whole state, each key a view of its own disjoint part
+        # of the buffer (a conversion per small array costs tens of microseconds each)
+        state = np.concatenate([joint, tcp, instrument])
+        parts = _float32_views([state, joint, tcp, instrument])
+        stage = min(self._stage, len(self.stages) - 1)
+        flags = torch.tensor([bool(v) for v in success.values()] + [bool(safety.get(f, False)) for f in SAFETY_FLAGS])
+        flags = flags.split(1)
         obs = {
             "image": {cam: self._frames[cam] for cam in keys.CAMERAS},
             "depth": {keys.EXTERIOR: self._frames["depth"]},
-            "state": f32(np.concatenate([joint, tcp, instrument])),
-            "joint_pos": f32(joint),
-            "tcp_pose": f32(tcp),
-            "instrument": f32(instrument),
-            "stage": torch.tensor(min(self._stage, len(self.stages) - 1), dtype=torch.int64),
+            "state": parts[0],
+            "joint_pos": parts[1],
+            "tcp_pose": parts[2],
+            "instrument": parts[3],
+            "stage": torch.tensor(stage, dtype=torch.int64),
         }
         out = {
             keys.OBSERVATION: obs,
-            keys.INSTRUCTION: text,
-            keys.SUCCESS: {s: torch.tensor([bool(v)]) for s, v in success.items()},
-            keys.SAFETY: {f: torch.tensor([bool(safety.get(f, False))]) for f in SAFETY_FLAGS},
+            keys.INSTRUCTION: self.instructions[stage],
+            keys.SUCCESS: dict(zip(success, flags)),
+            keys.SAFETY: dict(zip(SAFETY_FLAGS, flags[len(success):])),
             keys.RENDER: torch.tensor(True),
         }
         if self.privileged:
-            out[keys.PRIVILEGED] = {k: f32(v) for k, v in self._privileged().items()}
+            priv = self._privileged()
+            out[keys.PRIVILEGED] = dict(zip(priv, _float32_views(list(priv.values()))))
         return TensorDict(out, batch_size=[], device=self.device)
 
     # -- episode ---------------------------------------------------------------------------------
@@ -330,6 +336,14 @@ class SurgicalEnv(EnvBase):
     _style = np.zeros(3)
     _style_t = (0.0, 1.0)
     _stage = 0
+
+
+def _float32_views(arrays: list) -> list[torch.Tensor]:
+    """``arrays`` as float32 tensors of their shapes, converted in one go: disjoint views of one
+    buffer (the same values as converting each)."""
+    arrays = [np.asarray(a) for a in arrays]
+    flat = torch.from_numpy(np.concatenate([a.reshape(-1) for a in arrays]).astype(np.float32))
+    return [t.view(a.shape) for t, a in zip(flat.split([a.size for a in arrays]), arrays)]
 
 
 def _dataclass(cls, value):
