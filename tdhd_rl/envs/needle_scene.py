@@ -16,7 +16,7 @@ import pybullet as p
 
 from tdhd_rl.envs.geometry import quat_conj, quat_from_matrix, quat_mul, quat_rotate
 from tdhd_rl.envs.platform import ARMS, SceneConfig
-from tdhd_rl.envs.scene import SIM_SCALE, PlatformScene
+from tdhd_rl.envs.scene import SIM_SCALE, PlatformScene, world_read
 
 __all__ = ["NeedleConfig", "NeedleGeometry", "NeedleScene"]
 
@@ -41,8 +41,14 @@ class NeedleGeometry:
 
 @dataclass
 class NeedleConfig(SceneConfig):
-    """The platform's settings plus the needle and its grasp model."""
+    """The platform's settings plus the needle and its grasp model.
 
+    Physics: 120 Hz (4 steps per control period) and 20 solver iterations, the cheapest setting
+    under which every needle expert keeps its success rate (docs/envs.md, "Physics"); the
+    platform's 240 Hz and 50 iterations cost 3x the time for no measured difference."""
+
+    physics_hz: float = 120.0
+    solver_iterations: int = 20
     needle: NeedleGeometry = field(default_factory=NeedleGeometry)
     #: grasp model: a grasp holds a torque up to grip_torque * cos(misalignment) about the jaw
     #: closing axis; beyond it the needle slips (rotates) at slip_rate per N m of excess
@@ -120,12 +126,14 @@ class NeedleScene(PlatformScene):
             pos, quat = c.getBasePositionAndOrientation(self.needle)
             c.resetBasePositionAndOrientation(self.needle, [pos[0] + S * dxy[0], pos[1] + S * dxy[1], pos[2]], quat)
 
+    @world_read
     def needle_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Pose of the needle frame (origin at the arc centre, see :class:`NeedleGeometry`)."""
         com, quat = self.client.getBasePositionAndOrientation(self.needle)
         quat = np.array(quat)
         return np.array(com) / SIM_SCALE - quat_rotate(quat, self._needle_com), quat
 
+    @world_read
     def needle_point(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """World position and tangent of the needle's arc at parameter ``t`` (0 = midpoint)."""
         pos, quat = self.needle_pose()

@@ -39,7 +39,7 @@ import pybullet as p
 
 from tdhd_rl.envs.geometry import quat_conj, quat_rotate
 from tdhd_rl.envs.platform import ARMS, SceneConfig
-from tdhd_rl.envs.scene import ASSET, SIM_SCALE, PlatformScene
+from tdhd_rl.envs.scene import ASSET, SIM_SCALE, PlatformScene, world_read
 
 __all__ = ["CUT_ANGLE", "OPEN_ANGLE", "SCISSORS", "TissueConfig", "TissueProperties", "TissueScene"]
 
@@ -72,7 +72,12 @@ class TissueProperties:
 
 @dataclass
 class TissueConfig(SceneConfig):
-    """Scene settings of the tissue suite: the platform's plus the membrane and the lesion."""
+    """Scene settings of the tissue suite: the platform's plus the membrane and the lesion.
+
+    Physics: 240 Hz (the membrane's springs need it, see ``TissueProperties.membrane_mass``) and
+    10 solver iterations: every tissue expert keeps its success rate (docs/envs.md, "Physics")."""
+
+    solver_iterations: int = 10
 
     membrane_size: float = 0.030  #: side of the square membrane [m]
     #: nodes per side (5 mm spacing): the soft body's cost grows fast with its node count
@@ -108,7 +113,7 @@ class TissueScene(PlatformScene):
         c.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD)
         c.setTimeStep(1.0 / cfg.physics_hz)
         c.setGravity(0, 0, -9.81 * SIM_SCALE)
-        c.setPhysicsEngineParameter(numSolverIterations=50, deterministicOverlappingPairs=1)
+        c.setPhysicsEngineParameter(numSolverIterations=cfg.solver_iterations, deterministicOverlappingPairs=1)
 
     _phantom_xy = np.zeros(2)
 
@@ -225,15 +230,18 @@ class TissueScene(PlatformScene):
             self.connections.append({"node": node, "anchor": anchor})
 
     # -- state ------------------------------------------------------------------------------------
+    @world_read
     def membrane_nodes(self) -> np.ndarray:
         """``[n * n, 3]`` current node positions [m]."""
         data = self.client.getMeshData(self.membrane, -1, flags=p.MESH_DATA_SIMULATION_MESH)
         return np.asarray(data[1], dtype=float) / SIM_SCALE
 
+    @world_read
     def lesion_pose(self) -> tuple[np.ndarray, np.ndarray]:
         pos, quat = self.client.getBasePositionAndOrientation(self.lesion)
         return np.array(pos) / SIM_SCALE, np.array(quat)
 
+    @world_read
     def lesion_point(self) -> np.ndarray:
         """The abnormal point: the top centre of the nodule."""
         pos, quat = self.lesion_pose()
@@ -279,6 +287,17 @@ class TissueScene(PlatformScene):
         for side in ARMS:
             for jaw in self.arms[side]["jaws"]:
                 c.setCollisionFilterPair(self.arms[side]["body"], self.membrane, jaw, -1, 0)
+        # The membrane touches only the pad it lies on and the nodule it holds. Bullet tests every
+        # node against every rigid body whose bounding box overlaps the membrane's (a soft-rigid
+        # pair costs as much as the membrane's own solve), so the pairs that cannot touch are
+        # filtered: the table below the pad, and the instruments' links above their jaws (the
+        # wrists stay >= 5 mm above the jaw tips, which is as deep as the jaws pinch into it)
+        c.setCollisionFilterPair(self.membrane, self.table, -1, -1, 0)
+        for side in ARMS:
+            arm = self.arms[side]
+            for link in range(-1, c.getNumJoints(arm["body"])):
+                if link not in arm["jaws"]:
+                    c.setCollisionFilterPair(arm["body"], self.membrane, link, -1, 0)
 
     def _update_objects(self) -> None:
         # only the left grasper holds the lesion; the right instrument is the scissors
