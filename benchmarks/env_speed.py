@@ -2,6 +2,11 @@
 rendering, the cost of one three-view observation, and where a control step's time goes.
 
     python benchmarks/env_speed.py [--task needle] [--steps 300] [--image-size 128 128] [--repeats 3]
+    python benchmarks/env_speed.py --task needle --baseline 11e4af1 --rounds 5
+
+``--baseline REV`` measures only the no-render rate, of this checkout and of the commit ``REV``
+(a ``git worktree``, see ``benchmarks/revisions.py``), alternating one subprocess of each per
+round, and prints both medians and their ratio: the speed-up measured in one run.
 
 Everything runs in this one process, torch pinned to one thread. The env is driven by the
 scripted expert (``make_env(task, privileged=True)``); only ``env.step`` calls are timed (the
@@ -20,6 +25,7 @@ import shlex
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -183,6 +189,62 @@ def rate(times: list[float]) -> float:
     return len(times) / sum(times) if times else float("nan")
 
 
+def rate_only(args) -> dict:
+    """One repeat's no-render control steps/s, printed as the JSON last line (``--rate-only``)."""
+    import json
+
+    torch.set_num_threads(1)
+    from tdhd_rl.envs import make_env, make_expert
+
+    env = make_env(args.task, privileged=True, seed=args.seed)
+    expert = make_expert(env)
+    res = drive(env, expert, args.steps, render=False)
+    env.close()
+    out = {"steps_s": rate(res["steps"]), "steps": len(res["steps"])}
+    print(json.dumps(out))
+    return out
+
+
+def compare(args) -> dict:
+    """``--baseline``: the no-render rate of this checkout and of ``args.baseline``, interleaved."""
+    from revisions import REPO, checkout, resolve
+
+    trees = {"now": REPO, args.baseline: checkout(args.baseline)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--rate-only", "--task", args.task,
+           "--steps", str(args.steps), "--seed", str(args.seed)]
+    print("env_speed: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))
+    print(f"machine: processor={cpu_name()!r} os.cpu_count()={os.cpu_count()} python {platform.python_version()}")
+    print(f"task {args.task}: no-render control steps/s of this checkout ({_head()}) and of {args.baseline} "
+          f"({resolve(args.baseline)[:12]}), {args.rounds} alternating rounds of one subprocess each, "
+          f"{args.steps} expert-driven env.step calls per subprocess")
+    from revisions import run_json
+
+    rates = {k: [] for k in trees}
+    for r in range(args.rounds):
+        for name, tree in (trees.items() if r % 2 == 0 else reversed(list(trees.items()))):
+            rates[name].append(run_json(tree, cmd)["steps_s"])
+        print(f"  round {r + 1}: " + "  ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items()), flush=True)
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    ratios = [a / b for a, b in zip(rates["now"], rates[args.baseline])]
+    print(f"median steps/s: now {med['now']:.1f}, {args.baseline} {med[args.baseline]:.1f}; "
+          f"now / {args.baseline} = {med['now'] / med[args.baseline]:.2f}x (median of per-round ratios "
+          f"{statistics.median(ratios):.2f}x)")
+    return {"now": med["now"], "baseline": med[args.baseline], "ratio": statistics.median(ratios)}
+
+
+def _head() -> str:
+    import subprocess
+
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=Path(__file__).parent).stdout.strip()
+        return f"{sha}{' + uncommitted changes' if dirty else ''}"
+    except OSError:
+        return "?"
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--task", default="needle")
@@ -193,7 +255,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--large-obs", type=int, default=2, help="observations per repeat at 480x640")
     ap.add_argument("--large-repeats", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--baseline", metavar="REV", help="compare the no-render rate with this git revision's")
+    ap.add_argument("--rounds", type=int, default=5, help="with --baseline: subprocesses of each revision")
+    ap.add_argument("--rate-only", action="store_true", help="print the no-render rate of one repeat as JSON")
     args = ap.parse_args(argv)
+    if args.rate_only:
+        return rate_only(args)
+    if args.baseline:
+        return compare(args)
     wall0 = time.perf_counter()
 
     torch.set_num_threads(1)
