@@ -364,7 +364,11 @@ def test_non_finite_action_is_rejected_and_nothing_is_sent():
 
 
 def test_recovers_from_dropped_replies_and_lost_connections():
-    env = make_sim_hardware_env("needle_reach", config={"max_steps": 40, "read_retries": 5, "reconnects": 3},
+    # the watchdog runs on the wall clock; in this unpaced lockstep simulation a reconnect plus a
+    # step took 79 ms on a loaded 2-core machine (> two 33 ms periods) and tripped it. The
+    # watchdog has its own tests on an injected clock; this one is about retries and reconnects.
+    env = make_sim_hardware_env("needle_reach", config={"max_steps": 40, "read_retries": 5, "reconnects": 3,
+                                                        "watchdog_timeout": 2.0},
                                 faults={"drop_rate": 0.2, "disconnect_rate": 0.03, "seed": 3})
     rollout = env.rollout(40, break_when_any_done=True)
     assert rollout.shape[0] == 40
