@@ -23,8 +23,9 @@ class RMSNorm(nn.Module):
         super().__init__()
         self.weight = nn.Parameter(torch.ones(dim))
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        return x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + 1e-6) * self.weight
+    def forward(self, x: torch.Tensor, modulation=None) -> torch.Tensor:
+        """``modulation`` is ignored: the same call as :class:`AdaRMSNorm`'s."""
+        return F.rms_norm(x, self.weight.shape, self.weight, 1e-6)
 
 
 class AdaRMSNorm(nn.Module):
@@ -37,10 +38,16 @@ class AdaRMSNorm(nn.Module):
         nn.init.normal_(self.to_scale_shift.weight, std=0.02)
         nn.init.zeros_(self.to_scale_shift.bias)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
-        normed = x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + 1e-6)
-        scale, shift = self.to_scale_shift(cond).unsqueeze(-2).chunk(2, dim=-1)
-        return normed * (1 + scale) + shift
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """``[..., cond_dim]`` -> ``[..., 2, dim]``: ``1 + scale`` and ``shift``. It does not
+        depend on the normalized input, so it can be computed once for many inputs."""
+        scale, shift = self.to_scale_shift(cond).unflatten(-1, (2, -1)).unbind(-2)
+        return torch.stack([1 + scale, shift], dim=-2)
+
+    def forward(self, x: torch.Tensor, modulation) -> torch.Tensor:
+        """``modulation``: ``(1 + scale, shift)`` from :meth:`modulation`, each broadcastable to ``x``."""
+        scale, shift = modulation
+        return torch.addcmul(shift, F.rms_norm(x, x.shape[-1:], None, 1e-6), scale)
 
 
 def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -86,12 +93,15 @@ class EncoderLayer(PrefixKV):
 
 
 class ExpertLayer(nn.Module):
-    """Action-expert layer: suffix queries attend to the cached prefix keys/values of the encoder
-    layer of the same depth and, bidirectionally, to the suffix itself.
+    """Action-expert layer: suffix queries attend, in one softmax, to the cached prefix
+    keys/values of the encoder layer of the same depth and, bidirectionally, to the suffix itself.
 
-    The suffix carries a sample dim (``[B, K, T, D]``) that the prefix cache (``[B, H, T_p, d]``)
-    does not: the K trajectories share the one cache, which is neither copied nor modified
-    between Euler steps.
+    Tokens are ``[N, T, D]``, one row per trajectory (N = envs x samples). ``prefix_kv``
+    ``[2, N, heads, T_p, d]`` is the prefix cache laid out per trajectory (computed once per
+    chunk, read by every Euler step); the suffix keys/values of each step are appended to it
+    for the attention. ``bias`` ``[N x heads, 1, T_p + T]`` is the additive attention mask (0 or
+    -inf). ``modulation`` is the four flow-time vectors of the two adaptive norms
+    (:meth:`modulation`), or None with plain RMSNorms (pi0).
     """
 
     def __init__(self, width: int, heads: int, head_dim: int, mlp_ratio: int, cond_dim: int | None):
@@ -103,19 +113,19 @@ class ExpertLayer(nn.Module):
         self.out = nn.Linear(heads * head_dim, width, bias=False)
         self.mlp = nn.Sequential(nn.Linear(width, mlp_ratio * width), nn.GELU(), nn.Linear(mlp_ratio * width, width))
 
-    def forward(self, y, prefix_k, prefix_v, prefix_mask, cond=None):
-        B, K, T, _ = y.shape
-        H = self.heads
-        q, k, v = (t.unflatten(-1, (H, -1)).permute(0, 3, 1, 2, 4) for t in self.qkv(self.norm1(y, cond)).chunk(3, dim=-1))
-        # [B, H, K, T, d]. The K samples' queries are stacked along the token axis against the
-        # one prefix cache [B, H, T_p, d]: a plain batched matmul, the cache is never copied.
-        n_p = prefix_k.shape[-2]
-        scores_p = (q.reshape(B, H, K * T, -1) @ prefix_k.transpose(-1, -2)).view(B, H, K, T, n_p) * self.scale
-        scores_p = scores_p.masked_fill(~prefix_mask[:, None, None, None, :], float("-inf"))
-        scores_s = (q @ k.transpose(-1, -2)) * self.scale  # each sample attends to its own suffix
-        weights = torch.softmax(torch.cat([scores_p, scores_s], dim=-1), dim=-1)
-        attn = (weights[..., :n_p].reshape(B, H, K * T, n_p) @ prefix_v).view(B, H, K, T, -1)
-        attn = attn + weights[..., n_p:] @ v
-        y = y + self.out(attn.permute(0, 2, 3, 1, 4).flatten(-2))
-        y = y + self.mlp(self.norm2(y, cond))
-        return y
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """``[..., cond_dim]`` -> ``[..., 4, width]``: (1 + scale, shift) of ``norm1``, then of ``norm2``."""
+        return torch.cat([self.norm1.modulation(cond), self.norm2.modulation(cond)], dim=-2)
+
+    def forward(self, y, prefix_kv, bias, modulation=None):
+        n, t, _ = y.shape
+        mod1, mod2 = (None, None) if modulation is None else (modulation[:2], modulation[2:])
+        qkv = self.qkv(self.norm1(y, mod1)).view(n, t, 3, self.heads, -1).permute(2, 0, 3, 1, 4)  # [3, N, heads, T, d]
+        kv = torch.cat([prefix_kv, qkv[1:]], dim=-2).flatten(1, 2)  # [2, N * heads, T_p + T, d]
+        q = qkv[0].reshape(n * self.heads, t, -1)
+        # explicit attention: on a CPU at these sizes (d = 16, tens of tokens) it is faster than
+        # scaled_dot_product_attention's fused kernel
+        scores = torch.baddbmm(bias, q, kv[0].transpose(-1, -2), alpha=self.scale)
+        attn = torch.bmm(torch.softmax(scores, dim=-1), kv[1]).view(n, self.heads, t, -1)
+        y = y + self.out(attn.transpose(1, 2).reshape(n, t, -1))
+        return y + self.mlp(self.norm2(y, mod2))

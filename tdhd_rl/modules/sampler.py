@@ -8,20 +8,36 @@ from tensordict.nn import TensorDictModuleBase
 from tdhd_rl import keys
 from tdhd_rl.modules.action_expert import ActionExpert
 
-__all__ = ["FlowMatchingSampler", "euler_integrate"]
+__all__ = ["FlowMatchingSampler", "euler_integrate", "flow_times"]
+
+
+def flow_times(num_steps: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """The Euler schedule ``[num_steps]``: ``tau_0 = 1``, ``tau_i = tau_{i-1} + dt`` with
+    ``dt = -1 / num_steps``, accumulated in ``dtype`` (openpi ``sample_actions``)."""
+    dt = -1.0 / num_steps
+    tau = torch.ones((), device=device, dtype=dtype)
+    taus = []
+    for _ in range(num_steps):
+        taus.append(tau)
+        tau = tau + dt
+    return torch.stack(taus)
 
 
 def euler_integrate(expert: ActionExpert, noise, kv, prefix_mask, state, num_steps: int) -> torch.Tensor:
-    """Integrate ``dx/dtau = v(x, tau)`` from ``tau = 1`` (noise) to ``tau = 0`` (actions) with
-    ``num_steps`` Euler steps (openpi ``sample_actions``: ``dt = -1 / num_steps``). The prefix
-    cache is only read; nothing is mutated between steps."""
-    x = noise
+    """Integrate ``dx/dtau = v(x, tau)`` from ``tau = 1`` (noise ``[B, K, H, A]``) to ``tau = 0``
+    (actions) with ``num_steps`` Euler steps (openpi ``sample_actions``: ``dt = -1 / num_steps``).
+
+    The schedule is fixed, so the expert's time conditioning is computed for all steps at once
+    and its prefix context once; each step runs only the part of the expert that depends on
+    ``x``. The prefix cache is only read; nothing is mutated between steps."""
+    batch, samples = noise.shape[:2]
     dt = -1.0 / num_steps
-    tau = torch.ones(noise.shape[:2], device=noise.device, dtype=noise.dtype)
-    for _ in range(num_steps):
-        x = x + dt * expert(x, tau, kv, prefix_mask, state)
-        tau = tau + dt
-    return x
+    conds = expert.time_conditioning(flow_times(num_steps, noise.device, noise.dtype))
+    context = expert.context(kv, prefix_mask, state, samples)
+    x = noise.flatten(0, 1)
+    for cond in conds.unbind(0):
+        x = torch.add(x, expert.velocity(x, cond, context), alpha=dt)
+    return x.unflatten(0, (batch, samples))
 
 
 class FlowMatchingSampler(TensorDictModuleBase):
