@@ -2,12 +2,15 @@
 
     python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2] [--device cuda]
 
-(a) one sample (K = 1); (b) the TDHD pair (K = 2, one batch, shared prefix cache); (c) the naive
-pair (two full K = 1 passes, prefix recomputed); and the prefix encoder's and the Euler loop's
-shares of (a). Prints b/a and b/c next to the targets (b/a <= 1.25, b/c <= 0.65, b <= 40 ms on
-2 cores). Observations come from a real env reset at the policy's image size. ``--device cuda``
-runs the policy on the GPU (the observation is copied there once; each timed call ends with
-``torch.cuda.synchronize()`` so the time is the kernels', not their launch).
+(a) one sample (K = 1) and (b) the TDHD pair (K = 2, one batch, shared prefix cache) are timed
+interleaved: each repeat times one call of each, in alternating order, so that the machine's
+load hits both alike; b/a is the median of the per-repeat ratios. Then (c) the naive pair (two
+full K = 1 passes, prefix recomputed) and the prefix encoder's and the Euler loop's shares of
+(a). Prints b/a and b next to the targets (b/a <= 1.15; b <= 25 ms, one 30 Hz control period)
+and b/c next to its target (<= 0.65). Observations come from a real env reset at the policy's
+image size. ``--device cuda`` runs the policy on the GPU (the observation is copied there once;
+each timed call ends with ``torch.cuda.synchronize()`` so the time is the kernels', not their
+launch).
 """
 from __future__ import annotations
 
@@ -26,17 +29,50 @@ from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules import make_policy
 
 
+WARMUP = 5  #: untimed calls before each measurement
+
+
+def elapsed_s(fn, sync) -> float:
+    start = time.perf_counter()
+    fn()
+    sync()
+    return time.perf_counter() - start
+
+
 def median_ms(fn, repeats: int, sync=lambda: None) -> float:
-    for _ in range(5):  # warm-up
+    for _ in range(WARMUP):
         fn()
     sync()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+    return 1e3 * statistics.median(elapsed_s(fn, sync) for _ in range(repeats))
+
+
+def interleaved_ms(fn_a, fn_b, repeats: int, sync=lambda: None) -> tuple[float, float, float]:
+    """Median ms of ``fn_a`` and of ``fn_b`` and the median of the per-repeat ratios b/a, each
+    repeat timing one call of each (a first on even repeats, b first on odd ones)."""
+    for _ in range(WARMUP):
+        fn_a(), fn_b()
+    sync()
+    a, b = [], []
+    for i in range(repeats):
+        if i % 2:
+            b.append(elapsed_s(fn_b, sync))
+            a.append(elapsed_s(fn_a, sync))
+        else:
+            a.append(elapsed_s(fn_a, sync))
+            b.append(elapsed_s(fn_b, sync))
+    ratio = statistics.median(tb / ta for ta, tb in zip(a, b))
+    return 1e3 * statistics.median(a), 1e3 * statistics.median(b), ratio
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux), else what ``platform`` knows."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def main(argv=None) -> dict:
@@ -67,8 +103,7 @@ def main(argv=None) -> dict:
     env.close()
 
     with torch.inference_mode():
-        a = median_ms(lambda: single(obs.clone()), args.repeats, sync)
-        b = median_ms(lambda: pair(obs.clone()), args.repeats, sync)
+        a, b, ratio = interleaved_ms(lambda: single(obs.clone()), lambda: pair(obs.clone()), args.repeats, sync)
         c = median_ms(lambda: (single(obs.clone()), single(obs.clone())), args.repeats, sync)
         prefix = median_ms(lambda: single.encoder(obs.clone()), args.repeats, sync)
         cached = single.encoder(obs.clone())
@@ -77,20 +112,20 @@ def main(argv=None) -> dict:
     n_enc = sum(p.numel() for p in single.encoder.parameters())
     n_exp = sum(p.numel() for p in single.sampler.parameters())
     print(f"command: {' '.join([os.path.basename(sys.argv[0]), *(argv if argv is not None else sys.argv[1:])])}")
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
     if device.type == "cuda":
         print(f"device: {device}, {torch.cuda.get_device_name(device)}")
     print(f"model: {cfg.variant}, prefix encoder {n_enc / 1e6:.2f} M params, action expert {n_exp / 1e6:.2f} M params "
           f"({n_enc / n_exp:.1f}x), {single.encoder.num_prefix_tokens} prefix tokens, H={cfg.horizon}, "
           f"{cfg.num_steps} Euler steps, views {cfg.image_size[0]}x{cfg.image_size[1]}")
-    print(f"(a) one sample, K=1                 {a:7.2f} ms")
+    print(f"(a) one sample, K=1                 {a:7.2f} ms   (interleaved with b)")
     print(f"    prefix encoder                  {prefix:7.2f} ms ({prefix / a:.0%} of a)")
     print(f"    Euler loop (expert x {cfg.num_steps})          {euler:7.2f} ms ({euler / a:.0%} of a)")
-    print(f"(b) TDHD pair, K=2, shared prefix   {b:7.2f} ms   target <= 40 ms: {'OK' if b <= 40 else 'MISSED'}")
+    print(f"(b) TDHD pair, K=2, shared prefix   {b:7.2f} ms   target <= 25 ms: {'OK' if b <= 25 else 'MISSED'}")
     print(f"(c) naive pair, prefix recomputed   {c:7.2f} ms")
-    print(f"b/a = {b / a:.2f}   target <= 1.25: {'OK' if b / a <= 1.25 else 'MISSED'}")
+    print(f"b/a = {ratio:.3f} (median of {args.repeats} interleaved pairs)   target <= 1.15: {'OK' if ratio <= 1.15 else 'MISSED'}")
     print(f"b/c = {b / c:.2f}   target <= 0.65: {'OK' if b / c <= 0.65 else 'MISSED'}")
-    return {"a": a, "b": b, "c": c, "prefix": prefix, "euler": euler}
+    return {"a": a, "b": b, "b/a": ratio, "c": c, "prefix": prefix, "euler": euler}
 
 
 if __name__ == "__main__":
