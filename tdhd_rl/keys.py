@@ -58,6 +58,8 @@ __all__ = [
     "SUCCESS",
     "TCP_POSE",
     "TERMINATED",
+    "TRACKED",
+    "TRACKED_VALID",
     "TRUNCATED",
     "VLA_ACTION",
     "camera_key",
@@ -98,6 +100,14 @@ TCP_POSE = (OBSERVATION_KEY, "tcp_pose")  #: [12] per arm position (3) + rotatio
 INSTRUMENT = (OBSERVATION_KEY, "instrument")  #: [4] the four instrument motor readings
 STAGE = (OBSERVATION_KEY, "stage")  #: int64 index of the current suite stage
 PRIVILEGED = "privileged"  #: simulator-only state for experts and success checks
+#: float32 [D]: the tracked object state a tracker reports (``observation="state"`` modes), in
+#: the world frame and in metres like the proprioception; D and the layout are the suite's
+#: (``tdhd_rl.envs.tasks.<suite>``: needle midpoint and tips; tissue lesion point, axis, cut
+#: target, remaining connections). Tracker noise, dropout and latency are applied already.
+TRACKED = (OBSERVATION_KEY, "tracked")
+#: bool [1]: whether the tracker's last refresh reported (False: a dropout, TRACKED holds the
+#: last report)
+TRACKED_VALID = (OBSERVATION_KEY, "tracked_valid")
 
 # -- env outputs ------------------------------------------------------------------------------
 REWARD = "reward"
