@@ -72,7 +72,10 @@ def test_teleop_records_trainable_resumable_episodes(tmp_path):
     from tdhd_rl.data.dataset import EpisodeDataset, episode_files
     from tdhd_rl.teleop import run
 
-    cfg = cfg_of("teleop", ["env.backend=sim", "env.name=needle_reach", "max_steps=8", "episodes=2", f"out_dir={tmp_path}"])
+    # the watchdog is not what this test checks: at its default (two 30 Hz periods) a loaded
+    # 2-core machine trips it between two keystrokes
+    cfg = cfg_of("teleop", ["env.backend=sim", "env.name=needle_reach", "max_steps=8", "episodes=2", f"out_dir={tmp_path}",
+                            "env.hardware.watchdog_timeout=5.0"])
     r, w = os.pipe()
     os.write(w, b"ddww")
     assert len(run(cfg, fd=r)) == 2
