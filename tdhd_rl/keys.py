@@ -47,6 +47,7 @@ __all__ = [
     "NOISE",
     "NOISE_IN",
     "OBSERVATION",
+    "OBSERVATION_MODES",
     "PRIVILEGED",
     "RENDER",
     "REWARD",
@@ -108,6 +109,10 @@ TRACKED = (OBSERVATION_KEY, "tracked")
 #: bool [1]: whether the tracker's last refresh reported (False: a dropout, TRACKED holds the
 #: last report)
 TRACKED_VALID = (OBSERVATION_KEY, "tracked_valid")
+#: the observation modes of the envs and the datasets (``make_env(observation=...)``): ``image``
+#: the camera views (IMAGE, DEPTH), ``state`` the tracked object state (TRACKED, TRACKED_VALID)
+#: in their place, ``image+state`` both; proprioception, stage and instruction are in every mode
+OBSERVATION_MODES = ("image", "state", "image+state")
 
 # -- env outputs ------------------------------------------------------------------------------
 REWARD = "reward"

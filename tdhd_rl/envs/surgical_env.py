@@ -12,15 +12,20 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_observation_mode
 from tdhd_rl.envs.experts import suite_expert_action
 from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.platform import ARMS
 from tdhd_rl.envs.tasks import SUITES, TASKS, TaskSpec, suite_id
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, SAFETY_FLAGS, STATE_LAYOUT, task_specs
+from tdhd_rl.envs.tracking import Tracker, TrackerModel
 
 # ACTION_LAYOUT, STATE_LAYOUT, SAFETY_FLAGS and task_specs live in tdhd_rl.envs.tasks.spec (no
 # simulator there); they stay importable from here, where users have imported them from
-__all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "SAFETY_FLAGS", "STATE_LAYOUT", "SurgicalEnv", "task_specs"]
+__all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "SAFETY_FLAGS", "STATE_LAYOUT", "SurgicalEnv", "Tracker", "task_specs"]
+
+#: the tracker model's own random stream beside the env's (see SurgicalEnv._set_seed)
+_TRACKER_STREAM = 0x747261636B
 
 @dataclass
 class Randomization:
@@ -63,8 +68,20 @@ class SurgicalEnv(EnvBase):
     The env honours the chunk executor's ``"render_observation"`` flag: it renders the cameras
     only where the flag is True or the episode ends; other steps return the last frames.
 
+    ``observation`` picks what stands for the scene (docs/envs.md, "Observation modes"):
+    ``"image"`` the camera views above; ``"state"`` the tracked object state in their place,
+    ``("observation", "tracked")`` (the suite's :attr:`~tdhd_rl.envs.tasks.suite.Suite.tracked_layout`)
+    and ``("observation", "tracked_valid")``, from the simulator through the :class:`Tracker`
+    model (noise, dropout, latency), refreshed where the cameras would render, and no camera is
+    ever rendered; ``"image+state"`` both. With ``privileged=True`` a state mode also exposes the
+    noise-free report at ``("privileged", "tracked")``. The tracker draws from a random stream of
+    its own, seeded with the env, so an episode's simulation is the same in every mode.
+
     Keyword Args:
         task (str): a key of ``TASKS`` (``needle_reach``, ..., ``tissue``).
+        observation (str): ``"image"`` (default), ``"state"`` or ``"image+state"``.
+        tracker (Tracker | dict): the tracker model of the state modes (default: 0.5 mm noise,
+            no dropout, no latency).
         image_size (tuple): (height, width) of every camera. Defaults to (64, 64).
         privileged (bool): expose ``("privileged", ...)``. Defaults to False.
         randomization (Randomization | dict): initial-state randomization.
@@ -77,6 +94,8 @@ class SurgicalEnv(EnvBase):
         self,
         *,
         task: str = "needle_reach",
+        observation: str = "image",
+        tracker: Tracker | dict | None = None,
         image_size: tuple[int, int] = (64, 64),
         privileged: bool = False,
         randomization: Randomization | dict | None = None,
@@ -87,6 +106,9 @@ class SurgicalEnv(EnvBase):
     ):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)}.")
+        self._images, self._tracked = check_observation_mode(observation, where=f"SurgicalEnv(task={task!r}) observation")
+        self.observation = observation  #: the observation mode
+        self.tracker = _dataclass(Tracker, tracker)  #: the tracker model's settings (state modes)
         if len(image_size) != 2 or min(image_size) < 8:
             raise ValueError(f"image_size must be (height, width) >= 8, got {tuple(image_size)!r}.")
         self.spec_task: TaskSpec = TASKS[task]
@@ -113,6 +135,11 @@ class SurgicalEnv(EnvBase):
         self.stages = self.spec_task.stages
         self.instructions = [self.suite.instructions[s] for s in self.stages]
         self._rng = np.random.default_rng()
+        self._tracker_model = None
+        if self._tracked:
+            self._tracker_model = TrackerModel(
+                self.tracker, measure=lambda: self.suite.tracked_measure(self.scene), report=self.suite.tracked_state
+            )
         self._make_specs()
         self._frames: dict | None = None
         self.render_count = 0
@@ -120,7 +147,8 @@ class SurgicalEnv(EnvBase):
 
     # -- specs ----------------------------------------------------------------------------------
     def _make_specs(self) -> None:
-        specs = task_specs(self.scene.cfg, self.stages, self.instructions)
+        specs = task_specs(self.scene.cfg, self.stages, self.instructions, observation=self.observation,
+                           tracked_dim=self.suite.tracked_dim)
         if self.privileged:
             specs["observation"][keys.PRIVILEGED] = Composite({k: Unbounded(v.shape) for k, v in self._privileged().items()})
         self.observation_spec = specs["observation"]
@@ -144,6 +172,8 @@ class SurgicalEnv(EnvBase):
         out["surface_z"] = np.array([scene.cfg.surface_z])
         out["stage_id"] = np.array(self.suite.stages.index(self._current_stage()), dtype=np.int64)
         out["suite_id"] = np.array([suite_id(self.suite.name)], dtype=np.int64)
+        if self._tracked:
+            out["tracked"] = self.suite.tracked_truth(scene)
         return out
 
     def _frame(self) -> dict:
@@ -166,6 +196,14 @@ class SurgicalEnv(EnvBase):
         self._frames = frames
         self.render_count += 1
 
+    def _refresh_observation(self) -> None:
+        """Render the cameras (image modes) and refresh the tracker (state modes): at reset, at
+        the steps the ``"render_observation"`` flag asks for and at an episode's end."""
+        if self._images:
+            self._render_frames()
+        if self._tracked:
+            self._tracker_model.refresh()
+
     def _observation(self, success: dict, safety: dict) -> TensorDict:
         scene = self.scene
         joint = np.concatenate([scene.arm_joints(s) for s in ARMS])
@@ -178,15 +216,21 @@ class SurgicalEnv(EnvBase):
         stage = min(self._stage, len(self.stages) - 1)
         flags = torch.tensor([bool(v) for v in success.values()] + [bool(safety.get(f, False)) for f in SAFETY_FLAGS])
         flags = flags.split(1)
-        obs = {
-            "image": {cam: self._frames[cam] for cam in keys.CAMERAS},
-            "depth": {keys.EXTERIOR: self._frames["depth"]},
+        obs = {}
+        if self._images:
+            obs["image"] = {cam: self._frames[cam] for cam in keys.CAMERAS}
+            obs["depth"] = {keys.EXTERIOR: self._frames["depth"]}
+        obs.update({
             "state": parts[0],
             "joint_pos": parts[1],
             "tcp_pose": parts[2],
             "instrument": parts[3],
             "stage": torch.tensor(stage, dtype=torch.int64),
-        }
+        })
+        if self._tracked:
+            model = self._tracker_model
+            obs[keys.TRACKED[1]] = torch.from_numpy(model.value.astype(np.float32))
+            obs[keys.TRACKED_VALID[1]] = torch.tensor([model.valid])
         out = {
             keys.OBSERVATION: obs,
             keys.INSTRUCTION: self.instructions[stage],
@@ -261,7 +305,9 @@ class SurgicalEnv(EnvBase):
                 f"{self.spec_task.name}: the expert could not produce the start state "
                 f"(stages {self.spec_task.setup_stages}) in 10 tries."
             )
-        self._render_frames()
+        if self._tracked:
+            self._tracker_model.reset()  # the tracker acquires the objects where the episode starts
+        self._refresh_observation()
         success = {s: False for s in self.stages}
         out = self._observation(success, {})
         out.update(self.full_done_spec.zero())
@@ -314,9 +360,11 @@ class SurgicalEnv(EnvBase):
             self._stage += 1
         terminated = bool(success[self.stages[-1]])
         truncated = not terminated and self._steps >= self.max_steps
+        if self._tracked:
+            self._tracker_model.record()
         render = tensordict.get(keys.RENDER, None)
         if render is None or bool(render) or terminated or truncated:
-            self._render_frames()
+            self._refresh_observation()
         out = self._observation(success, flags)
         out.set(keys.REWARD, torch.tensor([float(terminated)]))
         out.set(keys.TERMINATED, torch.tensor([terminated]))
@@ -327,6 +375,10 @@ class SurgicalEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
         self.scene._jitter_rng = np.random.default_rng(None if seed is None else seed + 1)
+        if self._tracker_model is not None:
+            # a stream of its own: the tracker's draws never shift the simulation's, so an
+            # episode is the same in every observation mode
+            self._tracker_model.rng = np.random.default_rng(None if seed is None else [int(seed) % (1 << 63), _TRACKER_STREAM])
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.scene.close()

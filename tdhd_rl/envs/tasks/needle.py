@@ -17,6 +17,8 @@
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tdhd_rl.envs.geometry import quat_rotate
@@ -25,9 +27,14 @@ from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN, MAX_SPEED, action, a
 from tdhd_rl.envs.tasks.spec import REACH_TOLERANCE, TaskSpec
 from tdhd_rl.envs.tasks.suite import Suite
 
-__all__ = ["LIFT_CLEARANCE", "NEEDLE", "NEEDLE_TASKS", "NeedleSuite", "expert_action", "needle_frame", "stage_success"]
+__all__ = ["LIFT_CLEARANCE", "NEEDLE", "NEEDLE_TRACKED_LAYOUT", "NEEDLE_TASKS", "NeedleSuite", "expert_action", "needle_frame", "stage_success"]
 
 LIFT_CLEARANCE = 0.01  #: [m] needle midpoint above the phantom surface
+
+#: ``("observation", "tracked")`` of the needle suite (``observation="state"``): what a needle
+#: tracker reports, three keypoints on the arc in the world frame [m]: its midpoint, its tip (arc
+#: parameter +pi/2) and its swaged end (-pi/2, where the suture attaches); 9 floats
+NEEDLE_TRACKED_LAYOUT = (("midpoint", 3), ("tip", 3), ("swage", 3))
 
 
 def needle_frame(scene) -> dict:
@@ -158,6 +165,16 @@ class NeedleSuite(Suite):
 
     def expert_action(self, priv, stage) -> np.ndarray:
         return expert_action(priv, stage)
+
+    tracked_layout = NEEDLE_TRACKED_LAYOUT
+
+    def tracked_measure(self, scene) -> tuple[np.ndarray, np.ndarray]:
+        half = math.pi / 2
+        points = np.stack([scene.needle_point(0.0)[0], scene.needle_point(half)[0], scene.needle_point(-half)[0]])
+        return points, np.zeros(0)
+
+    def tracked_state(self, points, counts) -> np.ndarray:
+        return np.asarray(points, dtype=np.float64).reshape(9)
 
 
 NEEDLE = NeedleSuite(

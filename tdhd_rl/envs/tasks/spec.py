@@ -19,6 +19,7 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_observation_mode
 from tdhd_rl.envs.platform import ARMS, JAW_LIMIT, SceneConfig
 
 __all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "task_specs"]
@@ -52,21 +53,33 @@ class TaskSpec:
     max_steps: int = 150
 
 
-def task_specs(cfg: SceneConfig, stages: tuple[str, ...], instructions: list[str]) -> dict:
+def task_specs(cfg: SceneConfig, stages: tuple[str, ...], instructions: list[str], *, observation: str = "image",
+               tracked_dim: int = 0) -> dict:
     """The observation / action / reward / done / state specs of a task env, shared by the
     simulated env and the hardware env (:class:`~tdhd_rl.envs.hardware.HardwareDualArmEnv`),
     so a policy trained in simulation runs on the robot unchanged.
 
+    ``observation`` (:data:`tdhd_rl.keys.OBSERVATION_MODES`): ``image`` has the camera views,
+    ``state`` the tracked object state (``tracked_dim`` floats, the suite's
+    ``tracked_layout``, and its validity flag) in their place, ``image+state`` both.
+
     The instruction goes out as text only: a policy tokenizes it with its own (checkpoint's)
     vocabulary, so no env publishes word ids another vocabulary would misread."""
+    images, tracked = check_observation_mode(observation, where="task_specs")
+    if tracked and not tracked_dim >= 1:
+        raise ValueError(f"task_specs: observation={observation!r} needs the suite's tracked_dim >= 1, got {tracked_dim!r}.")
     h, w = cfg.image_size
     flag = lambda: Categorical(2, shape=(1,), dtype=torch.bool)  # noqa: E731
-    obs = Composite(
-        image=Composite({cam: Unbounded((3, h, w), dtype=torch.uint8) for cam in keys.CAMERAS}),
-        depth=Composite({keys.EXTERIOR: Unbounded((1, h, w), dtype=torch.float32)}),
-        state=Unbounded((sum(n for _, n in STATE_LAYOUT),)),
-        stage=Bounded(0, len(stages) - 1, shape=(), dtype=torch.int64),
-    )
+    parts = {}
+    if images:
+        parts["image"] = Composite({cam: Unbounded((3, h, w), dtype=torch.uint8) for cam in keys.CAMERAS})
+        parts["depth"] = Composite({keys.EXTERIOR: Unbounded((1, h, w), dtype=torch.float32)})
+    parts["state"] = Unbounded((sum(n for _, n in STATE_LAYOUT),))
+    parts["stage"] = Bounded(0, len(stages) - 1, shape=(), dtype=torch.int64)
+    if tracked:
+        parts[keys.TRACKED[1]] = Unbounded((int(tracked_dim),))
+        parts[keys.TRACKED_VALID[1]] = flag()
+    obs = Composite(parts)
     for key, n in STATE_LAYOUT:
         obs[key[1:]] = Unbounded((n,))
     observation = Composite(

@@ -4,7 +4,8 @@ A suite (needle, tissue) is everything the envs know about one family of subtask
 in order and the instruction of each, its task envs (:class:`~tdhd_rl.envs.tasks.spec.TaskSpec`),
 the scene it runs in, how an episode places its objects, the object frame its success predicates
 read, the predicates, the privileged state its expert reads beside the platform's, the
-disturbances that act on its objects only, and the scripted expert. The simulated env
+disturbances that act on its objects only, the scripted expert, and the tracked object state
+of the ``state`` observation modes (its layout and what a tracker measures). The simulated env
 (:class:`~tdhd_rl.envs.SurgicalEnv`), the hardware env's simulated backend and the experts ask
 the suite object; nothing outside a suite's own file branches on its name. Each suite lives in
 ``tdhd_rl/envs/tasks/<suite>.py`` and is registered in :data:`tdhd_rl.envs.tasks.SUITES`.
@@ -26,6 +27,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from tdhd_rl.envs.tasks.spec import TaskSpec
+from tdhd_rl.envs.tracking import layout_slices
 
 __all__ = ["Suite"]
 
@@ -124,3 +126,32 @@ class Suite:
     def expert_action(self, priv: dict, stage: str) -> np.ndarray:
         """The scripted expert's 14-D action for ``stage`` from the privileged state."""
         raise NotImplementedError
+
+    # -- the tracked object state (observation modes "state", "image+state") ----------------------
+    #: ``((name, size), ...)``: what ``("observation", "tracked")`` concatenates, in order (world
+    #: frame, metres, as the proprioception); set by each suite
+    tracked_layout: tuple[tuple[str, int], ...] = ()
+
+    @property
+    def tracked_dim(self) -> int:
+        """D, the size of ``("observation", "tracked")``."""
+        return sum(int(n) for _, n in self.tracked_layout)
+
+    @property
+    def tracked_slices(self) -> dict[str, slice]:
+        """``{name: slice}`` of every :attr:`tracked_layout` entry in ``("observation", "tracked")``."""
+        return layout_slices(self.tracked_layout)
+
+    def tracked_measure(self, scene) -> tuple[np.ndarray, np.ndarray]:
+        """What a tracker measures now, true values: ``(points [K, 3], counts [C])``, the
+        positions of the points it sees (world frame, metres; the tracker model adds its noise to
+        these) and the counts it reports exactly (:mod:`tdhd_rl.envs.tracking`)."""
+        raise NotImplementedError
+
+    def tracked_state(self, points: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """The report ``[D]`` (:attr:`tracked_layout`) built from measured ``points`` and ``counts``."""
+        raise NotImplementedError
+
+    def tracked_truth(self, scene) -> np.ndarray:
+        """The noise-free report ``[D]`` now (``("privileged", "tracked")``)."""
+        return self.tracked_state(*self.tracked_measure(scene))

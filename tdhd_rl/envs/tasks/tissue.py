@@ -29,13 +29,22 @@ from tdhd_rl.envs.tasks.spec import REACH_TOLERANCE, TaskSpec
 from tdhd_rl.envs.tasks.suite import Suite
 
 __all__ = [
-    "LIFT_CLEARANCE", "RESECTION_CLEARANCE", "STABLE_STEPS", "TISSUE", "TISSUE_TASKS", "TissueSuite", "lesion_frame",
+    "LIFT_CLEARANCE", "RESECTION_CLEARANCE", "STABLE_STEPS", "TISSUE", "TISSUE_TRACKED_LAYOUT", "TISSUE_TASKS", "TissueSuite", "lesion_frame",
     "stage_success", "tissue_expert_action",
 ]
 
 LIFT_CLEARANCE = 0.005  #: [m] lesion underside above the phantom surface
 RESECTION_CLEARANCE = 0.02  #: [m] the severed lesion's underside above the surface
 STABLE_STEPS = 5  #: control steps the grasp must have held
+
+#: ``("observation", "tracked")`` of the tissue suite (``observation="state"``), world frame [m]:
+#: the lesion point (the nodule's top centre), the lesion's long axis (a unit vector toward its
+#: free end, away from the pedicle), the cut target (the first remaining connection's membrane
+#: node; once none is left, the pedicle end of the nodule, where the last cut was) and the number
+#: of connections left (the remaining boundary: 3 at the start, 0 once severed); 10 floats. The
+#: tracker measures four points (lesion point, the nodule's free and pedicle ends on its top
+#: face, the cut target), so the axis, from the two ends 7 mm apart, carries their noise
+TISSUE_TRACKED_LAYOUT = (("lesion_point", 3), ("lesion_axis", 3), ("cut_target", 3), ("connections_left", 1))
 
 
 def lesion_frame(scene) -> dict:
@@ -204,6 +213,23 @@ class TissueSuite(Suite):
 
     def expert_action(self, priv, stage) -> np.ndarray:
         return tissue_expert_action(priv, stage)
+
+    tracked_layout = TISSUE_TRACKED_LAYOUT
+
+    def tracked_measure(self, scene) -> tuple[np.ndarray, np.ndarray]:
+        _, quat = scene.lesion_pose()
+        point = scene.lesion_point()
+        half = quat_rotate(quat, [0.0, 1.0, 0.0]) * (scene.cfg.lesion_size[1] / 2)
+        free, pedicle_end = point + half, point - half
+        pedicle = scene.pedicle_points()
+        cut = pedicle[0] if len(pedicle) else pedicle_end
+        return np.stack([point, free, pedicle_end, cut]), np.array([len(scene.connections)], dtype=np.float64)
+
+    def tracked_state(self, points, counts) -> np.ndarray:
+        point, free, pedicle_end, cut = np.asarray(points, dtype=np.float64)
+        axis = free - pedicle_end
+        axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+        return np.concatenate([point, axis, cut, np.asarray(counts, dtype=np.float64).reshape(1)])
 
 
 TISSUE = TissueSuite(
