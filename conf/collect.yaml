@@ -11,6 +11,12 @@ episodes_per_task: 100      # successful episodes kept per task (the paper: 100 
 train_fraction: 0.8         # the first 80% of episode indices are "train", the rest "test"
 out_dir: data/${suite}
 image_size: [64, 64]        # (height, width) of every camera
+observation: image          # image: the views and the tracked object state per frame (serves every mode);
+                            # state: the tracked state only, nothing rendered (attrs observation=state)
+tracker:                    # the tracker model of the tracked state (tdhd_rl.envs.Tracker; docs/envs.md)
+  sigma: 0.0005             # [m] position noise std per coordinate
+  dropout: 0.0              # probability per refresh that the report holds, tracked_valid False
+  latency: 0                # [control steps]
 seed: 0                     # episode i of task j, attempt a uses seed + 10000 j + 1000 a + i
 perturb:                    # demonstrations with recoveries (tdhd_rl.envs.PerturbedExpert, DART-style)
   rate: 0.0                 # per step and open-jawed arm: probability of a one-step target offset

@@ -22,7 +22,7 @@ from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import CollectConfig, checked
 
 log = logging.getLogger(__name__)
-_ENVS: dict = {}  #: per worker process: task -> env
+_ENVS: dict = {}  #: per worker process: (task, image size, observation, tracker) -> env
 _POLICIES: dict = {}  #: per worker process: takeover checkpoint -> chunk callable
 
 
@@ -41,9 +41,15 @@ def collect_one(job: tuple) -> dict:
 
     cfg, task_index, task, index = job
     torch.set_num_threads(1)
-    env = _ENVS.get(task)
+    # observation=image records the views and the tracked state (one collection serves every
+    # mode); state records the tracked state only and renders nothing
+    observation = "state" if cfg["observation"] == "state" else "image+state"
+    tracker = dict(cfg["tracker"])
+    cache = (task, tuple(cfg["image_size"]), observation, tuple(sorted(tracker.items())))
+    env = _ENVS.get(cache)
     if env is None:
-        env = _ENVS[task] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]))
+        env = _ENVS[cache] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]),
+                                      observation=observation, tracker=tracker)
     expert = make_expert(env)
     takeover = cfg["takeover"]
     chunk_policy = _takeover_policy(takeover) if takeover["checkpoint"] else None
@@ -72,7 +78,9 @@ def collect_one(job: tuple) -> dict:
                 attrs=dict(task=task, suite=cfg["suite"], seed=seed, split=split, episode=index,
                            instruction=episode["language_instruction"][0], stages=list(env.stages),
                            perturb_rate=cfg["perturb"]["rate"], perturb_scale=cfg["perturb"]["scale"],
-                           perturb_start_steps=cfg["perturb"]["start_steps"], **extra),
+                           perturb_start_steps=cfg["perturb"]["start_steps"],
+                           tracked_layout=json.dumps([list(e) for e in env.suite.tracked_layout]),
+                           **{f"tracker_{k}": v for k, v in tracker.items()}, **extra),
             )
             return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}

@@ -32,7 +32,7 @@ from omegaconf import OmegaConf
 
 from tdhd_rl.transforms.tdhd import DEFAULTS as TDHD_DEFAULTS
 
-__all__ = ["CalibrateConfig", "check_device", "CollectConfig", "DeployConfig", "EvaluateConfig", "TrainConfig", "checked", "register"]
+__all__ = ["CalibrateConfig", "check_device", "CollectConfig", "TrackerConfig", "DeployConfig", "EvaluateConfig", "TrainConfig", "checked", "register"]
 
 COLLECTORS = ("single", "multi_sync")
 LOGGERS = ("csv", "tensorboard")
@@ -157,6 +157,23 @@ class TakeoverConfig:
 
 
 @dataclass
+class TrackerConfig:
+    """The tracker model of the tracked object state (:class:`tdhd_rl.envs.Tracker`)."""
+
+    sigma: float = 0.0005
+    dropout: float = 0.0
+    latency: int = 0
+
+    def __post_init__(self):
+        from tdhd_rl.envs.tracking import Tracker
+
+        try:
+            Tracker(sigma=self.sigma, dropout=self.dropout, latency=self.latency)
+        except ValueError as err:
+            raise ValueError(f"tracker: {err}") from None
+
+
+@dataclass
 class CollectConfig:
     suite: str = "needle"
     tasks: Optional[List[str]] = None
@@ -164,6 +181,8 @@ class CollectConfig:
     train_fraction: float = 0.8
     out_dir: str = "data/${suite}"
     image_size: List[int] = field(default_factory=lambda: [64, 64])
+    observation: str = "image"  #: image (and image+state): views and tracked state; state: the tracked state only, nothing rendered
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
     seed: int = 0
     perturb: PerturbConfig = field(default_factory=PerturbConfig)
     takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
@@ -181,6 +200,9 @@ class CollectConfig:
             raise ValueError(f"max_attempts must be an integer in [1, 10], got {self.max_attempts!r}.")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"image_size must be [height, width] in pixels, got {list(self.image_size)!r}.")
+        from tdhd_rl._validation import check_observation_mode
+
+        check_observation_mode(self.observation, where="collect.observation")
 
 
 # -- train ------------------------------------------------------------------------------------

@@ -3,6 +3,11 @@ _target_: tdhd_rl.envs.make_env
 name: tissue_lift
 image_size: [64, 64]        # (height, width); [480, 640] is the paper's resolution
 privileged: false           # expose ("privileged", ...) for experts
+observation: image          # image | state | image+state (docs/envs.md, "Observation modes")
+tracker:                    # the tracker model of the tracked object state (state modes; tdhd_rl.envs.Tracker)
+  sigma: 0.0005             # [m] std of the Gaussian noise per coordinate of every tracked point
+  dropout: 0.0              # probability per refresh of a dropout (the report holds, tracked_valid False)
+  latency: 0                # [control steps] a refresh reports the objects as they were this many steps ago
 max_steps: null             # null: the task's own limit
 seed: null
 randomization:

@@ -1,6 +1,7 @@
 """Offline BC data: HDF5 episodes -> per-step samples with H-step chunk targets.
 
-Each sample is the observation at step ``t`` (camera views, state, instruction) with the chunk
+Each sample is the observation at step ``t`` (camera views and/or the tracked object state, as
+the dataset's observation mode asks; proprioception; instruction) with the chunk
 target ``a[t .. t+H-1]`` at ``("vla_action", "chunk")`` and ``"action_is_pad"`` marking the steps
 past the end of the episode, built by torchrl's :class:`~torchrl.envs.transforms.ActionChunkTransform`.
 Samples live in a torchrl ``TensorDictReplayBuffer`` over ``LazyTensorStorage`` (RAM) or
@@ -8,6 +9,7 @@ Samples live in a torchrl ``TensorDictReplayBuffer`` over ``LazyTensorStorage`` 
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -17,11 +19,12 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs.transforms import ActionChunkTransform
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_observation_mode
 from tdhd_rl.data.hdf5 import episode_split, read_episode
 
 __all__ = ["EpisodeDataset", "episode_files"]
 
-_KEEP = [*(keys.camera_key(c) for c in keys.CAMERAS), keys.STATE, keys.CHUNK, keys.ACTION_IS_PAD]
+_CAMERA_KEYS = [keys.camera_key(c) for c in keys.CAMERAS]
 
 
 def episode_files(root, tasks, split: str | None) -> list[Path]:
@@ -54,32 +57,75 @@ class EpisodeDataset:
         horizon: chunk length H.
 
     Keyword Args:
+        observation: what a sample carries beside the proprioception
+            (:data:`tdhd_rl.keys.OBSERVATION_MODES`): ``"image"`` (default) the three camera
+            views, ``"state"`` the tracked object state (``keys.TRACKED``, ``keys.TRACKED_VALID``)
+            and no image (none is read from the files), ``"image+state"`` both. An episode
+            without what the mode needs is an error naming it and the missing key; in
+            ``"image"`` mode the tracked state is carried too where every episode has it.
         storage: ``"memory"`` (``LazyTensorStorage``) or a folder for ``LazyMemmapStorage``.
         stride: keep every ``stride``-th step of each episode (consecutive 30 Hz frames are
             nearly identical; DESIGN.md suggests subsampling).
+
+    Attributes:
+        observation: the mode asked for.
+        tracked_dim: D of ``keys.TRACKED`` when the samples carry it, else None.
+        tracked_layout: ``((name, size), ...)`` of ``keys.TRACKED`` as the files record it
+            (the suite's ``tracked_layout``), or None.
     """
 
-    def __init__(self, files, horizon: int, *, storage: str | Path = "memory", stride: int = 1):
+    def __init__(self, files, horizon: int, *, observation: str = "image", storage: str | Path = "memory", stride: int = 1):
         if not files:
             raise ValueError("EpisodeDataset got no episode files.")
-        self._build([read_episode(path) for path in files], horizon, storage, stride)
+        images, _ = check_observation_mode(observation, where="EpisodeDataset")
+        self._build([(str(path), read_episode(path, images=images)) for path in files], horizon, storage, stride, observation)
 
     @classmethod
-    def from_episodes(cls, episodes, horizon: int, *, storage: str | Path = "memory", stride: int = 1) -> EpisodeDataset:
+    def from_episodes(cls, episodes, horizon: int, *, observation: str = "image", storage: str | Path = "memory",
+                      stride: int = 1) -> EpisodeDataset:
         """From episode TensorDicts ``[T]`` (e.g. :func:`tdhd_rl.data.lerobot.episodes_from_lerobot`)."""
         if not episodes:
             raise ValueError("EpisodeDataset got no episodes.")
         self = cls.__new__(cls)
-        self._build(list(episodes), horizon, storage, stride)
+        self._build([(f"episode {i}", ep) for i, ep in enumerate(episodes)], horizon, storage, stride, observation)
         return self
 
-    def _build(self, episodes, horizon, storage, stride) -> None:
+    def _build(self, episodes, horizon, storage, stride, observation) -> None:
+        images, tracked = check_observation_mode(observation, where="EpisodeDataset")
+        for name, ep in episodes:
+            present = set(ep.keys(True, True))
+            if images:
+                missing = [k for k in _CAMERA_KEYS if k not in present]
+                if missing:
+                    raise ValueError(
+                        f"{name}: observation={observation!r} needs the camera views, but the episode has no "
+                        f"{missing[0]} (/observations/images/{missing[0][-1]}; a collection with observation=state "
+                        f"renders nothing and stores no views). Collect with observation=image (the default, which "
+                        f"stores the views and the tracked state) or use observation='state'."
+                    )
+            if tracked and keys.TRACKED not in present:
+                raise ValueError(
+                    f"{name}: observation={observation!r} needs the tracked object state {keys.TRACKED}, but the "
+                    f"episode has none (/observations/tracked): it was recorded before the tracked state was "
+                    f"stored, or without a tracker. Re-collect it (python -m tdhd_rl.collect) or use observation='image'."
+                )
+        # the tracked state rides along wherever every episode has one of the same layout, whatever the mode
+        self.observation = observation
+        self.tracked_dim, self.tracked_layout = None, None
+        if tracked or all(keys.TRACKED in ep.keys(True, True) for _, ep in episodes):
+            try:
+                self.tracked_dim, self.tracked_layout = _tracked_layout(episodes)
+            except ValueError:
+                if tracked:
+                    raise
+        carry = self.tracked_dim is not None
+        keep = [*(_CAMERA_KEYS if images else []), keys.STATE, *((keys.TRACKED, keys.TRACKED_VALID) if carry else ())]
         chunker = ActionChunkTransform(chunk_size=horizon)
         self.instructions: list[str] = []
         parts = []
-        for ep in episodes:
+        for _, ep in episodes:
             td = chunker(ep.select(keys.ACTION, ("next", keys.DONE)).unsqueeze(0)).squeeze(0)
-            sample = ep.select(*(k for k in _KEEP if k not in (keys.CHUNK, keys.ACTION_IS_PAD)))
+            sample = ep.select(*keep)
             sample[keys.CHUNK] = td[keys.CHUNK]
             sample[keys.ACTION_IS_PAD] = td[keys.ACTION_IS_PAD]
             ids = []
@@ -114,6 +160,14 @@ class EpisodeDataset:
     def states(self) -> torch.Tensor:
         return self.buffer[:][keys.STATE]
 
+    def tracked_states(self) -> torch.Tensor:
+        """Every sample's tracked object state where the tracker reported (``keys.TRACKED_VALID``),
+        for normalization statistics: ``[N_valid, D]``."""
+        if self.tracked_dim is None:
+            raise ValueError(f"EpisodeDataset(observation={self.observation!r}): the samples carry no {keys.TRACKED}.")
+        data = self.buffer[:]
+        return data[keys.TRACKED][data[keys.TRACKED_VALID].reshape(-1)]
+
     def with_text(self, batch: TensorDict) -> TensorDict:
         """Attach the instruction strings the policy reads to a sampled batch."""
         ids = batch.get(keys.INSTRUCTION_ID).reshape(-1).tolist()
@@ -128,3 +182,23 @@ class EpisodeDataset:
         """The whole dataset in order, in batches (validation)."""
         for start in range(0, self.size, batch_size):
             yield self.with_text(self.buffer[torch.arange(start, min(start + batch_size, self.size))])
+
+
+def _tracked_layout(episodes) -> tuple[int, tuple | None]:
+    """D of the episodes' tracked state (the same in every one, or an error naming the odd one)
+    and its layout as the files record it (``meta["tracked_layout"]``), if they do."""
+    dim, layout, first = None, None, None
+    for name, ep in episodes:
+        d = ep.get(keys.TRACKED).shape[-1]
+        meta = ep.get_non_tensor("meta") if "meta" in ep.keys() else None
+        recorded = meta.get("tracked_layout") if isinstance(meta, dict) else None
+        recorded = tuple((str(n), int(k)) for n, k in json.loads(recorded)) if recorded else None
+        if dim is None:
+            dim, layout, first = d, recorded, name
+        elif d != dim or (recorded is not None and layout is not None and recorded != layout):
+            raise ValueError(
+                f"{name}: its tracked state ({d} floats, layout {recorded}) differs from {first}'s ({dim}, {layout}): "
+                f"pool episodes of one suite per dataset."
+            )
+        layout = layout or recorded
+    return dim, layout

@@ -3,9 +3,11 @@
 Layout (``T`` steps; observation ``t`` precedes action ``t``, as in ALOHA's recorder):
 
 ```
-/observations/images/<cam>   (T, H, W, 3) uint8, chunked per frame, gzip
+/observations/images/<cam>   (T, H, W, 3) uint8, chunked per frame, gzip (not in a state-only file)
 /observations/qpos           (T, 14) float32: left 6 joints, left jaw, right 6 joints, right jaw
 /observations/depth/exterior (T, H, W) float32 [m]          -- extras of this project below
+/observations/tracked        (T, D) float32: the tracker's report (the suite's tracked_layout; state modes)
+/observations/tracked_valid  (T,) bool: whether the tracker's last refresh reported
 /observations/state          (T, 28) float32 (tdhd_rl.envs.STATE_LAYOUT)
 /observations/tcp_pose       (T, 12) float32
 /observations/instrument     (T, 4) float32: the four instrument motor readings
@@ -17,8 +19,13 @@ Layout (``T`` steps; observation ``t`` precedes action ``t``, as in ALOHA's reco
                              clamp/<flag> (T,2) bool, state_age, camera_skew, host_time (tdhd_rl.envs.hardware)
 /success/<stage>             (T,) bool: the stage's predicate after action t
 /language_instruction        (T,) utf-8 strings
-attrs: sim, task, suite, seed, split, episode, fps, instruction, stages, format
+attrs: sim, task, suite, seed, split, episode, fps, instruction, stages, format,
+       observation ("image", "state" or "image+state": what the file holds), and with the
+       tracked state tracked_layout (JSON [[name, size], ...]), tracker_sigma/_dropout/_latency
 ```
+
+A file written before the tracked state was stored has no ``observation`` attribute: it holds
+images only (``"image"``).
 """
 from __future__ import annotations
 
@@ -32,7 +39,10 @@ from tensordict import NonTensorStack, TensorDict
 from tdhd_rl import keys
 from tdhd_rl._io import atomic_path
 
-__all__ = ["FORMAT", "CorruptEpisodeError", "episode_from_rollout", "episode_split", "read_episode", "write_episode", "is_complete"]
+__all__ = [
+    "FORMAT", "CorruptEpisodeError", "episode_from_rollout", "episode_observation", "episode_split", "read_episode",
+    "write_episode", "is_complete",
+]
 
 FORMAT = "tdhd_rl.episode/1"
 
@@ -70,9 +80,14 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
     applied = rollout[keys.ACTION]
     label = rollout.get(keys.EXPERT_ACTION, applied)
     texts = [texts] * rollout.shape[0] if isinstance(texts, str) else list(texts)
+    # what the env's observation mode carried: the views, the tracked state, or both
+    images = "image" in obs.keys()
+    tracked = keys.TRACKED[1] in obs.keys()
     return {
-        "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS},
-        "depth": obs["depth", keys.EXTERIOR][:, 0].numpy().astype(np.float32),
+        "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS} if images else None,
+        "depth": obs["depth", keys.EXTERIOR][:, 0].numpy().astype(np.float32) if images else None,
+        "tracked": obs[keys.TRACKED[1]].numpy().astype(np.float32) if tracked else None,
+        "tracked_valid": obs[keys.TRACKED_VALID[1]].reshape(-1).numpy().astype(bool) if tracked else None,
         "qpos": _qpos(joint_pos, instrument),
         "state": obs["state"].numpy().astype(np.float32),
         "tcp_pose": obs["tcp_pose"].numpy().astype(np.float32),
@@ -87,16 +102,27 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
 
 def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 30.0) -> Path:
     """Write one episode atomically: a temporary file in the same folder, then a rename, so a
-    crash never leaves a partial file under the final name."""
+    crash never leaves a partial file under the final name. The ``observation`` attribute says
+    what it holds: the views (``episode["images"]``), the tracked state (``episode["tracked"]``)
+    or both."""
     path = Path(path)
+    has_images = episode.get("images") is not None
+    has_tracked = episode.get("tracked") is not None
+    if not (has_images or has_tracked):
+        raise ValueError(f"write_episode({path}): the episode has neither images nor a tracked state.")
+    observation = "image+state" if has_images and has_tracked else "image" if has_images else "state"
     # ".<stem>.*.tmp": the strays a resumed collection removes (tdhd_rl.collect.plan)
     with atomic_path(path, prefix=f".{path.stem}.", suffix=".tmp") as tmp, h5py.File(tmp, "w") as f:
         T = len(episode["action"])
-        images = f.create_group("observations/images")
-        for cam, frames in episode["images"].items():
-            images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=4)
-        obs = f["observations"]
-        obs.create_dataset("depth/exterior", data=episode["depth"], chunks=(1, *episode["depth"].shape[1:]), compression="gzip", compression_opts=4)
+        obs = f.create_group("observations")
+        if has_images:
+            images = obs.create_group("images")
+            for cam, frames in episode["images"].items():
+                images.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip", compression_opts=4)
+            obs.create_dataset("depth/exterior", data=episode["depth"], chunks=(1, *episode["depth"].shape[1:]), compression="gzip", compression_opts=4)
+        if has_tracked:
+            obs.create_dataset("tracked", data=np.asarray(episode["tracked"], dtype=np.float32))
+            obs.create_dataset("tracked_valid", data=np.asarray(episode["tracked_valid"], dtype=bool).reshape(T))
         for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
             obs.create_dataset(name, data=episode[name])
         f.create_dataset("action", data=episode["action"])
@@ -109,7 +135,7 @@ def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 
         for stage, flags in episode["success"].items():
             f.create_dataset(f"success/{stage}", data=flags)
         f.create_dataset("language_instruction", data=episode["language_instruction"], dtype=h5py.string_dtype("utf-8"))
-        for k, v in {"sim": True, **attrs, "fps": fps, "format": FORMAT}.items():
+        for k, v in {"sim": True, **attrs, "fps": fps, "format": FORMAT, "observation": observation}.items():
             f.attrs[k] = v
     return path
 
@@ -123,10 +149,12 @@ def is_complete(path: str | Path) -> bool:
         return False
 
 
-def read_episode(path: str | Path) -> TensorDict:
+def read_episode(path: str | Path, *, images: bool = True) -> TensorDict:
     """One episode as a TensorDict ``[T]`` in torchrl's canonical VLA layout (uint8 C x H x W
-    images), with ``("next", "done")`` True at the last step and the file's attributes under
-    ``"meta"`` (non-tensor). Raises :class:`CorruptEpisodeError` naming the file."""
+    images, where the file has them and ``images``; the tracked state at ``keys.TRACKED`` /
+    ``keys.TRACKED_VALID`` where it has it), with ``("next", "done")`` True at the last step and
+    the file's attributes under ``"meta"`` (non-tensor; ``meta["observation"]`` says what the
+    file holds). Raises :class:`CorruptEpisodeError` naming the file."""
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:
@@ -135,9 +163,13 @@ def read_episode(path: str | Path) -> TensorDict:
             obs = f["observations"]
             T = f["action"].shape[0]
             td = TensorDict(batch_size=[T])
-            for cam in obs["images"]:
-                td[keys.camera_key(cam)] = torch.from_numpy(obs["images"][cam][()]).permute(0, 3, 1, 2).contiguous()
-            td[keys.depth_key(keys.EXTERIOR)] = torch.from_numpy(obs["depth/exterior"][()]).unsqueeze(1)
+            if images and "images" in obs:
+                for cam in obs["images"]:
+                    td[keys.camera_key(cam)] = torch.from_numpy(obs["images"][cam][()]).permute(0, 3, 1, 2).contiguous()
+                td[keys.depth_key(keys.EXTERIOR)] = torch.from_numpy(obs["depth/exterior"][()]).unsqueeze(1)
+            if "tracked" in obs:
+                td[keys.TRACKED] = torch.from_numpy(obs["tracked"][()])
+                td[keys.TRACKED_VALID] = torch.from_numpy(obs["tracked_valid"][()]).unsqueeze(-1)
             for name, key in (("state", keys.STATE), ("tcp_pose", keys.TCP_POSE), ("instrument", keys.INSTRUMENT), ("stage", keys.STAGE)):
                 td[key] = torch.from_numpy(obs[name][()])
             td[(keys.OBSERVATION, "qpos")] = torch.from_numpy(obs["qpos"][()])
@@ -152,12 +184,26 @@ def read_episode(path: str | Path) -> TensorDict:
             td[("next", keys.DONE)] = done
             td[keys.INSTRUCTION] = NonTensorStack(*[s.decode() if isinstance(s, bytes) else s for s in f["language_instruction"][()]])
             meta = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+            meta.setdefault("observation", "image")  # written before the tracked state was stored
     except CorruptEpisodeError:
         raise
     except (OSError, KeyError, ValueError) as err:
         raise CorruptEpisodeError.of(path, f"corrupt or truncated episode file ({err})") from None
     td.set_non_tensor("meta", meta)
     return td
+
+
+def episode_observation(path: str | Path) -> str:
+    """What an episode file holds: ``"image"``, ``"state"`` or ``"image+state"`` (its
+    ``observation`` attribute; ``"image"`` for a file written before it existed). Raises
+    :class:`CorruptEpisodeError` naming the file when it cannot be opened."""
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            value = f.attrs.get("observation", "image")
+    except OSError as err:
+        raise CorruptEpisodeError.of(path, f"corrupt or truncated episode file ({err})") from None
+    return value.decode() if isinstance(value, bytes) else str(value)
 
 
 def episode_split(path: str | Path) -> str | None:

@@ -39,8 +39,9 @@ def lerobot_columns(files) -> dict:
         "next.done": torch.cat([p["next", keys.DONE] for p in parts]),
         "task": [t for p in parts for t in p[keys.INSTRUCTION]],
     }
-    for cam in keys.CAMERAS:
-        columns[f"observation.images.{cam}"] = torch.cat([p[keys.camera_key(cam)] for p in parts])
+    if all(keys.camera_key(keys.EXTERIOR) in p.keys(True) for p in parts):  # (a state-only collection has no views)
+        for cam in keys.CAMERAS:
+            columns[f"observation.images.{cam}"] = torch.cat([p[keys.camera_key(cam)] for p in parts])
     return columns
 
 
