@@ -7,6 +7,7 @@
 _target_: tdhd_rl.envs.hardware.make_hardware_env
 backend: emulator
 name: needle                 # task: stages, instructions and time limit (tdhd_rl.envs.TASKS)
+observation: image           # image | state | image+state (state: the object tracker's report instead of the views)
 image_size: [64, 64]         # (height, width) every camera must deliver (= the policy's)
 seed: 0                      # object placement at each reset (emulator / sim only)
 addresses:                   # one controller per arm (RealMan default port 8080)
@@ -41,4 +42,10 @@ limits:                      # tdhd_rl.envs.hardware.SafetyLimits: SET THESE FOR
   max_instrument_speed: 4.0  # [rad/s]
 cameras: null                # {exterior: {_target_: your.RGBDSource, ...}, left_wrist: ..., right_wrist: ...};
                              # null: the simulated views (emulator / sim only)
+object_tracker: null         # {_target_: your.ObjectTracker, ...} (state modes, realman); null: the simulated
+                             # tracker (emulator / sim only), with the tracker model below
+tracker:                     # tdhd_rl.envs.Tracker of the simulated tracker (emulator / sim)
+  sigma: 0.0005              # [m] position noise std per coordinate
+  dropout: 0.0               # probability per refresh that the report holds, tracked_valid False
+  latency: 0                 # [control periods]
 faults: null                 # e.g. {drop_rate: 0.05, latency: 0.005}: FaultInjectingDriver around the backend

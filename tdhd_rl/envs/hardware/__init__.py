@@ -8,8 +8,9 @@
 Pieces: the driver interface (:mod:`.driver`), backends (:class:`SimDriver`,
 :class:`RealManDriver`, :class:`FaultInjectingDriver`), the RealMan controller emulator
 (:mod:`.emulator`), the safety filter (:mod:`.safety`), the watchdog / e-stop / pacer
-(:mod:`.runtime`), camera sources (:mod:`.cameras`), recording and teleoperation
-(:mod:`.record`). See docs/hardware.md.
+(:mod:`.runtime`), camera sources (:mod:`.cameras`), object trackers of the state
+observation modes (:mod:`.tracker`), recording and teleoperation (:mod:`.record`). See
+docs/hardware.md.
 """
 from __future__ import annotations
 
@@ -48,6 +49,7 @@ from tdhd_rl.envs.hardware.safety import (
     SafetyLimits,
 )
 from tdhd_rl.envs.hardware.sim import SimArms, SimDriver
+from tdhd_rl.envs.hardware.tracker import ObjectTracker, SimObjectTracker
 
 __all__ = [
     "ARMS",
@@ -70,12 +72,14 @@ __all__ = [
     "HardwareConfig",
     "HardwareDualArmEnv",
     "NonFiniteCommand",
+    "ObjectTracker",
     "RobotState",
     "SafetyFilter",
     "SafetyLimits",
     "SimArms",
     "SimCamera",
     "SimDriver",
+    "SimObjectTracker",
     "StaleFrameError",
     "StaleStateError",
     "Watchdog",
@@ -92,10 +96,14 @@ def make_sim_cameras(sim: SimArms) -> dict:
     return {cam: SimCamera(sim, cam, clock=sim.clock) for cam in keys.CAMERAS}
 
 
-def make_sim_hardware_env(task: str = "needle", *, image_size=(64, 64), seed: int | None = 0, config: dict | None = None,
-                          limits: dict | None = None, faults: dict | None = None) -> HardwareDualArmEnv:
+def make_sim_hardware_env(task: str = "needle", *, observation: str | None = None, image_size=(64, 64), seed: int | None = 0,
+                          config: dict | None = None, limits: dict | None = None, faults: dict | None = None,
+                          tracker: dict | None = None) -> HardwareDualArmEnv:
     """The hardware env over :class:`SimDriver` (lockstep, unpaced): the whole hardware stack
     (safety filter, watchdog, e-stop, stale-state checks) against the simulated platform; the
     needle (or lesion) is re-placed at every reset from ``seed``. ``config``:
-    :class:`HardwareConfig` fields."""
-    return make_hardware_env("sim", task, image_size=image_size, seed=seed, hardware=config, limits=limits, faults=faults)
+    :class:`HardwareConfig` fields; ``observation`` and ``tracker`` (the simulated
+    :class:`SimObjectTracker`'s :class:`~tdhd_rl.envs.tracking.Tracker` fields) as in
+    :func:`make_hardware_env`."""
+    return make_hardware_env("sim", task, observation=observation, image_size=image_size, seed=seed, hardware=config,
+                             limits=limits, faults=faults, tracker=tracker)

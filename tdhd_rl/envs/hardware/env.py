@@ -14,6 +14,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
+from tdhd_rl._validation import check_observation_mode
 from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.hardware.cameras import CameraSource, StaleFrameError
 from tdhd_rl.envs.hardware.driver import (
@@ -31,6 +32,7 @@ from tdhd_rl.envs.hardware.runtime import (
     StaleStateError,
     Watchdog,
 )
+from tdhd_rl.envs.hardware.tracker import ObjectTracker
 from tdhd_rl.envs.hardware.safety import (
     CLAMP_FLAGS,
     NonFiniteCommand,
@@ -54,6 +56,8 @@ class HardwareConfig:
     """Run-time settings of the hardware loop (limits live in :class:`SafetyLimits`)."""
 
     task: str = "needle"  #: a key of ``tdhd_rl.envs.TASKS``: stages, instructions, time limit
+    #: ``image`` (the camera views), ``state`` (the object tracker's report instead) or ``image+state``
+    observation: str = "image"
     image_size: tuple = (64, 64)  #: (height, width) every camera must deliver
     control_hz: float = 30.0
     max_steps: int | None = None  #: time limit; default the task's
@@ -71,6 +75,7 @@ class HardwareConfig:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"HardwareConfig: unknown task {self.task!r}; choose one of {sorted(TASKS)}")
+        check_observation_mode(self.observation, where="HardwareConfig.observation")
         if not self.control_hz > 0:
             raise ValueError(f"HardwareConfig: control_hz must be > 0, got {self.control_hz!r}")
         for name in ("max_state_age", "max_frame_age", "home_tolerance", "home_timeout"):
@@ -101,10 +106,19 @@ class HardwareDualArmEnv(EnvBase):
     (it engages the e-stop), stale state or frames (:class:`StaleStateError`, the episode
     ends), a driver error that retries cannot clear. ``with env:`` stops and disconnects.
 
+    With ``config.observation`` ``"state"`` (or ``"image+state"``) the observation carries the
+    tracked object state from ``tracker`` at ``("observation", "tracked")`` /
+    ``("observation", "tracked_valid")``, read where the cameras would be (reset, rendered steps,
+    an episode's end) and held between; in ``"state"`` no camera is read (``cameras`` may be
+    empty) and the diagnostics have no frame ages. A report flagged invalid is replaced by the
+    last valid one.
+
     Args:
         driver: the backend.
         cameras: ``{camera: CameraSource}`` for ``exterior`` (RGB-D), ``left_wrist``,
-            ``right_wrist``.
+            ``right_wrist`` (image modes).
+        tracker: an :class:`~tdhd_rl.envs.hardware.tracker.ObjectTracker` reporting the task's
+            suite layout (state modes).
         config: :class:`HardwareConfig` (or a dict of its fields).
         limits: :class:`SafetyLimits` (or a dict).
         kinematics: the arm model (default: the project's RM65 URDF).
@@ -116,23 +130,42 @@ class HardwareDualArmEnv(EnvBase):
         watchdog_thread: run the watchdog in a thread on ``clock`` (default True).
     """
 
-    def __init__(self, driver: DualArmDriver, cameras: dict[str, CameraSource], *, config: HardwareConfig | dict | None = None,
+    def __init__(self, driver: DualArmDriver, cameras: dict[str, CameraSource], *, tracker: ObjectTracker | None = None,
+                 config: HardwareConfig | dict | None = None,
                  limits: SafetyLimits | dict | None = None, kinematics: ArmKinematics | None = None,
                  success_fn: Callable | None = None, on_reset: Callable[[], None] | None = None,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
                  watchdog_thread: bool = True, device=None):
         self.hw = config if isinstance(config, HardwareConfig) else HardwareConfig(**dict(config or {}))
         limits = limits if isinstance(limits, SafetyLimits) else SafetyLimits(**dict(limits or {}))
-        missing = [c for c in keys.CAMERAS if c not in cameras]
-        if missing:
-            raise ValueError(f"HardwareDualArmEnv: cameras {missing} missing; need {list(keys.CAMERAS)}")
-        if not getattr(cameras[keys.EXTERIOR], "has_depth", False):
-            raise ValueError("HardwareDualArmEnv: the exterior camera must be an RGB-D source (has_depth)")
-        super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
-        self.driver, self.cameras = driver, dict(cameras)
+        self._images, self._tracked = check_observation_mode(self.hw.observation, where="HardwareConfig.observation")
+        cameras = dict(cameras or {})
+        if self._images:
+            missing = [c for c in keys.CAMERAS if c not in cameras]
+            if missing:
+                raise ValueError(f"HardwareDualArmEnv: cameras {missing} missing; need {list(keys.CAMERAS)}")
+            if not getattr(cameras[keys.EXTERIOR], "has_depth", False):
+                raise ValueError("HardwareDualArmEnv: the exterior camera must be an RGB-D source (has_depth)")
         self.task = TASKS[self.hw.task]
+        suite = SUITES[self.task.suite]
+        if self._tracked:
+            if not isinstance(tracker, ObjectTracker):
+                raise ValueError(
+                    f"HardwareDualArmEnv: observation={self.hw.observation!r} needs an ObjectTracker "
+                    f"(tdhd_rl.envs.hardware.ObjectTracker), got {tracker!r}"
+                )
+            if tracker.layout and tuple(tracker.layout) != tuple(suite.tracked_layout):
+                raise ValueError(
+                    f"HardwareDualArmEnv: the tracker reports {tuple(tracker.layout)}; task {self.task.name!r} "
+                    f"needs the {suite.name} suite's tracked_layout {tuple(suite.tracked_layout)}"
+                )
+        super().__init__(batch_size=torch.Size([]), device="cpu" if device is None else device)
+        self.driver, self.cameras, self.tracker = driver, cameras, tracker
+        self.tracked_dim = suite.tracked_dim  #: D of ("observation", "tracked")
+        self._tracked_value: np.ndarray | None = None
+        self._tracked_valid = False
         self.stages = self.task.stages
-        self.instructions = [SUITES[self.task.suite].instructions[s] for s in self.stages]
+        self.instructions = [suite.instructions[s] for s in self.stages]
         self.max_steps = int(self.hw.max_steps or self.task.max_steps)
         self.scene_cfg = SceneConfig(image_size=tuple(int(v) for v in self.hw.image_size), control_hz=self.hw.control_hz)
         self.kin = kinematics or ArmKinematics(config=self.scene_cfg)
@@ -155,11 +188,12 @@ class HardwareDualArmEnv(EnvBase):
 
     # -- specs --------------------------------------------------------------------------------------
     def _make_specs(self) -> None:
-        specs = task_specs(self.scene_cfg, self.stages, self.instructions)
+        specs = task_specs(self.scene_cfg, self.stages, self.instructions, observation=self.hw.observation,
+                           tracked_dim=self.tracked_dim)
         obs = specs["observation"]
         if self.hw.diagnostics:
             flag2 = lambda: Categorical(2, shape=(2,), dtype=torch.bool)
-            obs[keys.HARDWARE] = Composite(
+            diag = dict(
                 applied_joints=Unbounded((12,)),
                 applied_instrument=Unbounded((4,)),
                 clamp=Composite({f: flag2() for f in (*TCP_FLAGS, *CLAMP_FLAGS)}),
@@ -171,6 +205,9 @@ class HardwareDualArmEnv(EnvBase):
                 retries=Unbounded((1,), dtype=torch.int64),
                 host_time=Unbounded((1,), dtype=torch.float64),
             )
+            if not self._images:  # no camera is read
+                del diag["frame_age"], diag["camera_skew"]
+            obs[keys.HARDWARE] = Composite(diag)
         self.observation_spec = obs
         self.state_spec = specs["state"]
         self.action_spec = specs["action"]
@@ -281,41 +318,67 @@ class HardwareDualArmEnv(EnvBase):
         self._frames = frames
         return frames
 
+    def _read_tracker(self, refresh: bool) -> tuple[np.ndarray, bool]:
+        """The tracker's report where the cameras would be read (``refresh``), else the held one.
+        An invalid report holds the last valid value (zeros before the first)."""
+        if refresh or self._tracked_value is None:
+            value, valid = self.tracker.read()
+            value = np.asarray(value, dtype=np.float64)
+            if value.shape != (self.tracked_dim,):
+                raise ValueError(
+                    f"object tracker {type(self.tracker).__name__} reported shape {value.shape}; task "
+                    f"{self.task.name!r} needs ({self.tracked_dim},) (its suite's tracked_layout)"
+                )
+            valid = bool(valid)
+            if valid and not np.isfinite(value).all():
+                raise ValueError(f"object tracker {type(self.tracker).__name__} reported a non-finite value flagged valid: {value.tolist()}")
+            if not valid:
+                value = self._tracked_value if self._tracked_value is not None else np.zeros(self.tracked_dim)
+            self._tracked_value, self._tracked_valid = value, valid
+        return self._tracked_value, self._tracked_valid
+
     def _observation(self, state: RobotState, render: bool, success: dict, safety: dict, diag: dict | None) -> TensorDict:
         q = state.joints()
         tcp = np.concatenate([
             np.concatenate([pos, tool_rotvec(quat)]) for pos, quat in (self.kin.tcp_pose(side, q[i]) for i, side in enumerate(ARMS))
         ])
         joint, instrument = q.reshape(12), state.instrument().reshape(4)
-        frames = self._read_frames(render)
+        frames = self._read_frames(render) if self._images else None
         f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
         stage = min(self._stage, len(self.stages) - 1)
         text = self.instructions[stage]
-        obs = {
-            "image": {cam: frames[cam] for cam in keys.CAMERAS},
-            "depth": {keys.EXTERIOR: frames["depth"]},
+        obs = {}
+        if self._images:
+            obs["image"] = {cam: frames[cam] for cam in keys.CAMERAS}
+            obs["depth"] = {keys.EXTERIOR: frames["depth"]}
+        obs.update({
             "state": f32(np.concatenate([joint, tcp, instrument])),
             "joint_pos": f32(joint),
             "tcp_pose": f32(tcp),
             "instrument": f32(instrument),
             "stage": torch.tensor(stage, dtype=torch.int64),
-        }
+        })
+        if self._tracked:
+            value, valid = self._read_tracker(render)
+            obs[keys.TRACKED[1]] = f32(value)
+            obs[keys.TRACKED_VALID[1]] = torch.tensor([valid])
         if self.hw.diagnostics:
             now = self.clock()
-            stamps = frames["_stamps"]
             d = diag or {}
             hardware = {
                 "applied_joints": f32(d.get("joints", q).reshape(12)),
                 "applied_instrument": f32(d.get("instrument", state.instrument()).reshape(4)),
                 "clamp": {f: torch.as_tensor(np.asarray(d.get("flags", {}).get(f, np.zeros(2, bool)), dtype=bool)) for f in (*TCP_FLAGS, *CLAMP_FLAGS)},
                 "state_age": f32([now - state.host_time]),
-                "frame_age": f32(now - stamps),
-                "camera_skew": f32([float(stamps.max() - stamps.min())]),
                 "lateness": f32([d.get("lateness", 0.0)]),
                 "overruns": torch.tensor([self.pacer.overruns], dtype=torch.int64),
                 "retries": torch.tensor([self.retries], dtype=torch.int64),
                 "host_time": torch.tensor([now], dtype=torch.float64),
             }
+            if self._images:
+                stamps = frames["_stamps"]
+                hardware["frame_age"] = f32(now - stamps)
+                hardware["camera_skew"] = f32([float(stamps.max() - stamps.min())])
         out = {
             keys.OBSERVATION: obs,
             keys.INSTRUCTION: text,
@@ -340,6 +403,9 @@ class HardwareDualArmEnv(EnvBase):
         self._check_age(state)
         self.filter.reset(instrument=state.instrument())
         self._jaw_target = np.full(2, self.hw.home_instrument)
+        if self._tracked:
+            self._tracked_value = None
+            self.tracker.reset()
         out = self._observation(state, True, {}, {}, None)
         out.update(self.full_done_spec.zero())
         self.pacer.restart()
@@ -467,6 +533,8 @@ class HardwareDualArmEnv(EnvBase):
                 self.kin.close()
                 for cam in self.cameras.values():
                     cam.close()
+                if self.tracker is not None:
+                    self.tracker.close()
                 for thing in self.owned:
                     thing.stop()
                 self.owned.clear()

@@ -46,7 +46,7 @@ class SimTaskSuccess:
 
 def _sim_arms(task: str, image_size, seed):
     """Simulated arms for ``task``, the reset hook that re-places the objects (and settles
-    them, as the simulated env does), and the success predicates."""
+    them, as the simulated env does), the success predicates and the suite."""
     from tdhd_rl.envs.platform import ARMS
     from tdhd_rl.envs.surgical_env import Randomization
     from tdhd_rl.envs.tasks import SUITES, TASKS
@@ -71,19 +71,22 @@ def _sim_arms(task: str, image_size, seed):
                 sim.hold(side)
         success.reset()
 
-    return sim, place, success
+    return sim, place, success, suite
 
 
 def make_hardware_env(
     backend: str = "emulator",
     name: str = "needle",
     *,
+    observation: str | None = None,
     image_size=(64, 64),
     addresses: dict | None = None,
     sdk: dict | None = None,
     hardware: dict | None = None,
     limits: dict | None = None,
     cameras: dict | None = None,
+    tracker: dict | None = None,
+    object_tracker=None,
     faults: dict | None = None,
     seed: int | None = 0,
     **unknown: Any,
@@ -95,6 +98,8 @@ def make_hardware_env(
             ``"emulator"`` (the same SDK against the loopback controller emulator, over the
             simulated arms, in real time) or ``"sim"`` (:class:`SimDriver`, lockstep).
         name: the task (stages, instructions, time limit), a key of ``TASKS``.
+        observation: ``"image"``, ``"state"`` or ``"image+state"`` (``HardwareConfig.observation``;
+            None: ``hardware["observation"]``, default ``"image"``).
         image_size: (height, width) every camera must deliver.
         addresses: ``{"left": [ip, port], "right": [ip, port]}`` (``realman``).
         sdk: ``RealManDriver`` options (``timeout_ms``, ``follow``).
@@ -102,6 +107,12 @@ def make_hardware_env(
         limits: :class:`SafetyLimits` fields.
         cameras: ``{camera: CameraSource}`` (Hydra-instantiated); ``None`` uses the simulated
             views, for ``emulator`` and ``sim`` only.
+        tracker: :class:`~tdhd_rl.envs.tracking.Tracker` fields of the simulated object tracker
+            (``emulator``, ``sim``; state modes).
+        object_tracker: an :class:`~tdhd_rl.envs.hardware.tracker.ObjectTracker`
+            (Hydra-instantiated), needed by ``realman`` in the state modes; ``None`` uses the
+            simulated tracker (:class:`~tdhd_rl.envs.hardware.tracker.SimObjectTracker`),
+            for ``emulator`` and ``sim`` only.
         faults: :class:`FaultInjectingDriver` options wrapped around the backend.
         seed: placement of the simulated objects at each reset (``emulator``, ``sim``).
     """
@@ -111,23 +122,42 @@ def make_hardware_env(
         raise ValueError(f"make_hardware_env: unknown backend {backend!r}; choose one of {BACKENDS}")
     size = tuple(int(v) for v in image_size)
     hw = {"task": name, "image_size": size, **dict(hardware or {})}
+    if observation is not None:
+        hw["observation"] = observation
     if backend == "sim":
         hw.setdefault("pace", False)
     hw_config, safety = HardwareConfig(**hw), SafetyLimits(**dict(limits or {}))  # validated before any work
+    from tdhd_rl._validation import check_observation_mode
+    from tdhd_rl.envs.tracking import Tracker
+
+    images, tracked = check_observation_mode(hw_config.observation, where="make_hardware_env observation")
+    try:
+        tracker_config = Tracker(**dict(tracker or {}))
+    except TypeError as err:
+        raise ValueError(f"make_hardware_env: bad tracker options {dict(tracker or {})!r}: {err}") from None
     owned, on_reset, sim, success = [], None, None, None
     if backend == "realman":
         from tdhd_rl.envs.hardware.realman import RealManDriver
 
         if not addresses or set(addresses) != {"left", "right"}:
             raise ValueError(f"make_hardware_env(backend='realman'): addresses must give 'left' and 'right' [ip, port], got {addresses!r}")
-        if cameras is None:
+        if cameras is None and images:
             raise ValueError(
                 "make_hardware_env(backend='realman'): set env.cameras to your camera sources "
                 "({exterior: {_target_: ...}, left_wrist: ..., right_wrist: ...}; tdhd_rl.envs.hardware.CameraSource)"
             )
+        if object_tracker is None and tracked:
+            raise ValueError(
+                f"make_hardware_env(backend='realman', observation={hw_config.observation!r}): set env.object_tracker "
+                f"to your tracker ({{_target_: ...}}; tdhd_rl.envs.hardware.ObjectTracker)"
+            )
         driver = RealManDriver(left=tuple(addresses["left"]), right=tuple(addresses["right"]), **dict(sdk or {}))
     else:
-        sim, on_reset, success = _sim_arms(name, size, seed)
+        sim, on_reset, success, suite = _sim_arms(name, size, seed)
+        if object_tracker is None and tracked:
+            from tdhd_rl.envs.hardware.tracker import SimObjectTracker
+
+            object_tracker = SimObjectTracker(sim, suite, tracker_config, seed=seed)
         if backend == "sim":
             driver = SimDriver(sim)
         else:
@@ -139,11 +169,11 @@ def make_hardware_env(
             driver = RealManDriver(**emulator.addresses(), **dict(sdk or {}))
     if faults:
         driver = FaultInjectingDriver(driver, **dict(faults))
-    if cameras is None:
+    if cameras is None and images:
         from tdhd_rl.envs.hardware import make_sim_cameras
 
         cameras = make_sim_cameras(sim)
-    env = HardwareDualArmEnv(driver, dict(cameras), config=hw_config, limits=safety,
-                             on_reset=on_reset, success_fn=success)
+    env = HardwareDualArmEnv(driver, dict(cameras or {}), tracker=object_tracker if tracked else None, config=hw_config,
+                             limits=safety, on_reset=on_reset, success_fn=success)
     env.owned.extend(owned)
     return env

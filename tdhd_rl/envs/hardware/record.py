@@ -16,6 +16,7 @@ file descriptor); a haptic device (the paper's Geomagic Touch) or a spacemouse i
 from __future__ import annotations
 
 import abc
+import json
 import os
 import select
 from pathlib import Path
@@ -134,13 +135,18 @@ def record_episode(env, device: TeleopDevice, path: str | Path, *, max_steps: in
         "hardware/applied_joints": hw["applied_joints"].numpy().astype(np.float32),
         "hardware/applied_instrument": hw["applied_instrument"].numpy().astype(np.float32),
         "hardware/state_age": hw["state_age"].numpy()[:, 0].astype(np.float32),
-        "hardware/camera_skew": hw["camera_skew"].numpy()[:, 0].astype(np.float32),
         "hardware/host_time": hw["host_time"].numpy()[:, 0],
     }
+    if "camera_skew" in hw.keys():  # (no camera is read in the state observation mode)
+        extras["hardware/camera_skew"] = hw["camera_skew"].numpy()[:, 0].astype(np.float32)
     for flag, values in hw["clamp"].items():
         extras[f"hardware/clamp/{flag}"] = values.numpy().astype(bool)
     episode["extras"] = extras
     episode["timestamps"] = rollout["hardware", "host_time"].numpy()[:, 0] if ("hardware", "host_time") in rollout.keys(True) else None
     meta = {"task": env.task.name, "suite": env.task.suite, "split": "train", "seed": -1, "episode": 0,
             "instruction": env.instructions[0], "stages": list(env.stages), "sim": False, **(attrs or {})}
+    if episode.get("tracked") is not None:
+        from tdhd_rl.envs.tasks import SUITES
+
+        meta.setdefault("tracked_layout", json.dumps([list(e) for e in SUITES[env.task.suite].tracked_layout]))
     return write_episode(path, episode, attrs=meta, fps=env.hw.control_hz)

@@ -41,6 +41,8 @@ class SimArms:
         self.lock = threading.RLock()
         self.sim_time = 0.0  #: simulated seconds since construction (the "device" clock)
         self.steps = 0
+        #: callables run after every control period, under the lock (a simulated tracker's record)
+        self.on_step: list[Callable[[], None]] = []
         self._targets = {}
         with self.lock:
             for side in ARMS:
@@ -89,6 +91,8 @@ class SimArms:
             self.scene.step_physics()
             self.sim_time += self.dt
             self.steps += 1
+            for hook in self.on_step:
+                hook()
 
 
 class SimDriver(DualArmDriver):
