@@ -196,6 +196,12 @@ class SurgicalEnv(EnvBase):
         self._frames = frames
         self.render_count += 1
 
+    @property
+    def tracker_refreshes(self) -> int:
+        """Refreshes of the tracker since construction (dropouts included; 0 in ``image`` mode),
+        the state modes' counterpart of :attr:`render_count`."""
+        return 0 if self._tracker_model is None else self._tracker_model.refreshes
+
     def _refresh_observation(self) -> None:
         """Render the cameras (image modes) and refresh the tracker (state modes): at reset, at
         the steps the ``"render_observation"`` flag asks for and at an episode's end."""
