@@ -3,6 +3,13 @@ rendering, the cost of one three-view observation, and where a control step's ti
 
     python benchmarks/env_speed.py [--task needle] [--steps 300] [--image-size 128 128] [--repeats 3]
     python benchmarks/env_speed.py --task needle --baseline 11e4af1 --rounds 5
+    python benchmarks/env_speed.py --task needle --observation image state --image-size 64 64 --steps 100
+
+``--observation MODE [MODE ...]`` compares observation modes (``image``, ``state``,
+``image+state``; docs/envs.md, "Observation modes") in one run: control steps/s with an
+observation at every step, and whole expert episodes (reset + steps to the end) with an
+observation at every step and at every ``--every``-th step (a chunk executor's pattern), with
+each mode's ratio to the first.
 
 ``--baseline REV`` measures only the no-render rate, of this checkout and of the commit ``REV``
 (a ``git worktree``, see ``benchmarks/revisions.py``), alternating one subprocess of each per
@@ -205,6 +212,74 @@ def rate_only(args) -> dict:
     return out
 
 
+def episode_time(env, expert, every: int) -> tuple[float, int]:
+    """Seconds of ``env.reset`` and ``env.step`` calls of one expert episode (to its end), with
+    an observation asked for at every ``every``-th step; and the episode's steps."""
+    from torchrl.envs.utils import step_mdp
+
+    from tdhd_rl import keys
+
+    t0 = time.perf_counter()
+    td = env.reset()
+    total = time.perf_counter() - t0
+    for i in range(env.max_steps):
+        td = expert(td)
+        td.set(keys.RENDER, torch.tensor((i + 1) % every == 0))
+        t0 = time.perf_counter()
+        out = env.step(td)
+        total += time.perf_counter() - t0
+        if bool(out.get(("next", keys.DONE))):
+            return total, i + 1
+        td = step_mdp(out)
+    return total, env.max_steps
+
+
+def observation_compare(args) -> dict:
+    """``--observation``: steps/s and episode times of each observation mode, in one run."""
+    torch.set_num_threads(1)
+    from tdhd_rl.envs import make_env, make_expert
+
+    size = tuple(args.image_size)
+    print("env_speed: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))
+    print(f"machine: processor={cpu_name()!r} os.cpu_count()={os.cpu_count()} python {platform.python_version()}")
+    print(f"task {args.task} @ {size[0]}x{size[1]}, seed {args.seed}, torch 1 thread; only env.reset / env.step are timed; "
+          f"medians over {args.repeats} repeats of {args.steps} steps and over {args.episodes} episodes\n")
+    results = {}
+    for mode in args.observation:
+        env = make_env(args.task, privileged=True, seed=args.seed, image_size=size, observation=mode)
+        expert = make_expert(env)
+        rates = []
+        for r in range(args.repeats):
+            env.set_seed(args.seed + r)
+            res = drive(env, expert, args.steps, render=True)
+            rates.append(rate(res["steps"] + res["end_steps"]))
+        every_step, chunked, lengths = [], [], []
+        for e in range(args.episodes):
+            for every, out in ((1, every_step), (args.every, chunked)):
+                env.set_seed(args.seed + 100 + e)  # the same episode for both patterns (and every mode)
+                seconds, steps = episode_time(env, expert, every)
+                out.append(seconds)
+            lengths.append(steps)
+        results[mode] = {"steps_s": statistics.median(rates), "episode_s": statistics.median(every_step),
+                         "episode_chunked_s": statistics.median(chunked), "episode_steps": statistics.median(lengths),
+                         "renders": env.render_count}
+        env.close()
+    first = args.observation[0]
+    print(f"  {'mode':12s} {'steps/s':>9s} {'ms/step':>8s}   {'episode s':>9s} {'(obs every step)':16s}   "
+          f"{'episode s':>9s} (obs every {args.every}th)   steps/episode")
+    for mode, r in results.items():
+        print(f"  {mode:12s} {r['steps_s']:9.1f} {1e3 / r['steps_s']:8.2f}   {r['episode_s']:9.3f} {'':16s}   "
+              f"{r['episode_chunked_s']:9.3f} {'':18s}   {r['episode_steps']:.0f}")
+    for mode, r in results.items():
+        if mode == first:
+            continue
+        base = results[first]
+        print(f"  {mode} vs {first}: steps/s x{r['steps_s'] / base['steps_s']:.2f}; episode time "
+              f"/{base['episode_s'] / r['episode_s']:.2f} (observation every step), "
+              f"/{base['episode_chunked_s'] / r['episode_chunked_s']:.2f} (every {args.every}th step)")
+    return results
+
+
 def compare(args) -> dict:
     """``--baseline``: the no-render rate of this checkout and of ``args.baseline``, interleaved."""
     from revisions import REPO, checkout, resolve
@@ -258,9 +333,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--baseline", metavar="REV", help="compare the no-render rate with this git revision's")
     ap.add_argument("--rounds", type=int, default=5, help="with --baseline: subprocesses of each revision")
     ap.add_argument("--rate-only", action="store_true", help="print the no-render rate of one repeat as JSON")
+    ap.add_argument("--observation", nargs="+", metavar="MODE",
+                    help="compare these observation modes (image, state, image+state): steps/s and episode times")
+    ap.add_argument("--episodes", type=int, default=3, help="with --observation: expert episodes timed per mode")
+    ap.add_argument("--every", type=int, default=10, help="with --observation: an observation every n-th step")
     args = ap.parse_args(argv)
     if args.rate_only:
         return rate_only(args)
+    if args.observation:
+        return observation_compare(args)
     if args.baseline:
         return compare(args)
     wall0 = time.perf_counter()
