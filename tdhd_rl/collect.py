@@ -130,6 +130,12 @@ def validate(cfg) -> dict:
         cfg["tasks"] = resolve_tasks(cfg["suite"], cfg["tasks"])
     except ValueError as err:
         raise ValueError(f"collect: {err}") from None
+    from tdhd_rl.envs.tracking import Tracker
+
+    try:
+        Tracker(**cfg["tracker"])
+    except ValueError as err:
+        raise ValueError(f"collect.tracker: {err}") from None
     perturb, takeover = cfg["perturb"], cfg["takeover"]
     if takeover["checkpoint"] is not None:
         if not Path(takeover["checkpoint"]).is_file():

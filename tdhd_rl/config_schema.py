@@ -158,19 +158,13 @@ class TakeoverConfig:
 
 @dataclass
 class TrackerConfig:
-    """The tracker model of the tracked object state (:class:`tdhd_rl.envs.Tracker`)."""
+    """The tracker model of the tracked object state: :class:`tdhd_rl.envs.Tracker`'s fields
+    (its ranges are checked by the app with ``Tracker`` itself; importing it here would make
+    every importer of this module, the policy package included, import the envs)."""
 
     sigma: float = 0.0005
     dropout: float = 0.0
     latency: int = 0
-
-    def __post_init__(self):
-        from tdhd_rl.envs.tracking import Tracker
-
-        try:
-            Tracker(sigma=self.sigma, dropout=self.dropout, latency=self.latency)
-        except ValueError as err:
-            raise ValueError(f"tracker: {err}") from None
 
 
 @dataclass

@@ -393,7 +393,7 @@ def test_dataset_names_an_episode_without_the_tracked_state(tmp_path):
 def test_collect_rejects_a_bad_mode_or_tracker(tmp_path):
     with pytest.raises(ValueError, match="collect.observation: unknown observation mode 'pixels'"):
         run(small_cfg(tmp_path, observation="pixels"))
-    with pytest.raises(ValueError, match=r"tracker: Tracker: dropout must be a probability in \[0, 1\), got 1.5"):
+    with pytest.raises(ValueError, match=r"collect.tracker: Tracker: dropout must be a probability in \[0, 1\), got 1.5"):
         run(small_cfg(tmp_path, tracker=dict(dropout=1.5)))
     assert not (tmp_path / "needle_reach").exists()
 
