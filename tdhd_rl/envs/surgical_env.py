@@ -18,14 +18,11 @@ from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.platform import ARMS
 from tdhd_rl.envs.tasks import SUITES, TASKS, TaskSpec, suite_id
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, SAFETY_FLAGS, STATE_LAYOUT, task_specs
-from tdhd_rl.envs.tracking import Tracker, TrackerModel
+from tdhd_rl.envs.tracking import Tracker, TrackerModel, tracker_rng
 
 # ACTION_LAYOUT, STATE_LAYOUT, SAFETY_FLAGS and task_specs live in tdhd_rl.envs.tasks.spec (no
 # simulator there); they stay importable from here, where users have imported them from
 __all__ = ["ACTION_LAYOUT", "Disturbances", "Randomization", "SAFETY_FLAGS", "STATE_LAYOUT", "SurgicalEnv", "Tracker", "task_specs"]
-
-#: the tracker model's own random stream beside the env's (see SurgicalEnv._set_seed)
-_TRACKER_STREAM = 0x747261636B
 
 @dataclass
 class Randomization:
@@ -384,7 +381,7 @@ class SurgicalEnv(EnvBase):
         if self._tracker_model is not None:
             # a stream of its own: the tracker's draws never shift the simulation's, so an
             # episode is the same in every observation mode
-            self._tracker_model.rng = np.random.default_rng(None if seed is None else [int(seed) % (1 << 63), _TRACKER_STREAM])
+            self._tracker_model.rng = tracker_rng(seed)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.scene.close()

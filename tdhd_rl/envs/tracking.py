@@ -40,7 +40,16 @@ from numbers import Integral
 
 import numpy as np
 
-__all__ = ["Tracker", "TrackerModel", "layout_slices"]
+__all__ = ["Tracker", "TrackerModel", "layout_slices", "tracker_rng"]
+
+#: the tracker's own random stream beside its env's (the tracker never shifts the simulation's draws)
+_TRACKER_STREAM = 0x747261636B
+
+
+def tracker_rng(seed: int | None) -> np.random.Generator:
+    """The tracker model's generator for an env (or backend) seeded with ``seed``: a stream of
+    its own, so an episode's simulation is the same in every observation mode."""
+    return np.random.default_rng(None if seed is None else [int(seed) % (1 << 63), _TRACKER_STREAM])
 
 
 @dataclass

@@ -17,12 +17,9 @@ import abc
 
 import numpy as np
 
-from tdhd_rl.envs.tracking import Tracker, TrackerModel
+from tdhd_rl.envs.tracking import Tracker, TrackerModel, tracker_rng
 
 __all__ = ["ObjectTracker", "SimObjectTracker"]
-
-#: the simulated tracker's own random stream beside the backend's placement generator
-_TRACKER_STREAM = 0x747261636B
 
 
 class ObjectTracker(abc.ABC):
@@ -80,8 +77,7 @@ class SimObjectTracker(ObjectTracker):
                 raise ValueError(f"SimObjectTracker: bad Tracker options {dict(config)!r}: {err}") from None
         self.sim, self.suite, self.config = sim, suite, config
         self.layout = tuple(suite.tracked_layout)
-        rng = np.random.default_rng(None if seed is None else [int(seed) % (1 << 63), _TRACKER_STREAM])
-        self.model = TrackerModel(config, measure=self._measure, report=suite.tracked_state, rng=rng)
+        self.model = TrackerModel(config, measure=self._measure, report=suite.tracked_state, rng=tracker_rng(seed))
         sim.on_step.append(self.model.record)  # (called under the sim's lock)
 
     def _measure(self):
