@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from tdhd_rl import keys
+from tdhd_rl.observation import check_observation_mode, observation_groups
 
 __all__ = ["PolicyConfig"]
 
@@ -22,6 +23,11 @@ class PolicyConfig:
     expert the small one, as in pi0 (Gemma-2B + Gemma-300M); they share the number of layers,
     heads and head size because every expert layer attends to the prefix keys and values of
     the encoder layer of the same depth.
+
+    ``observation`` picks the groups the prefix encoder reads (docs/policy.md, "Observation
+    modes"): the camera views (``"image"``), the tracked object state (``"state"``: no conv stem
+    is built) or both; the instruction and the proprioception always. A checkpoint without the
+    field (written before the modes existed) reads ``"image"``.
     """
 
     variant: str = "pi05"  #: "pi0" (state as a suffix token, time mixed into action tokens) or "pi05" (discretized state in the prefix, time through adaptive RMSNorm)
@@ -51,6 +57,13 @@ class PolicyConfig:
     #: targets after sampling (:class:`~tdhd_rl.modules.normalization.ActionFrame`). Empty: absolute
     delta_action_dims: tuple[int, ...] = ()
     delta_state_dims: tuple[int, ...] = ()  #: the state dims they are relative to (same length)
+    #: the groups the policy reads: "image" (camera views), "state" (tracked object state,
+    #: ``("observation", "tracked")``) or "image+state"; instruction and proprioception always
+    observation: str = "image"
+    #: D, the size of ``("observation", "tracked")`` (suite-specific: needle 9, tissue 10); the
+    #: state modes need it (``python -m tdhd_rl.train`` takes it from the dataset when None), image mode None
+    tracked_dim: int | None = None
+    tracked_group: int = 3  #: tracked dims per prefix token (3: one token per tracked 3-D point; the last one zero-padded)
     time_beta: tuple[float, float] = (1.5, 1.0)  #: training time distribution Beta(a, b) * 0.999 + 0.001 (openpi)
     extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
 
@@ -63,10 +76,20 @@ class PolicyConfig:
         self.delta_state_dims = tuple(int(v) for v in self.delta_state_dims)
         if self.variant not in ("pi0", "pi05"):
             raise ValueError(f"variant must be 'pi0' or 'pi05', got {self.variant!r}.")
+        check_observation_mode(self.observation)
+        if self.reads_state:
+            if isinstance(self.tracked_dim, bool) or not isinstance(self.tracked_dim, int) or self.tracked_dim < 1:
+                raise ValueError(
+                    f"observation={self.observation!r} needs tracked_dim, the size of {keys.TRACKED} (a positive "
+                    f"integer; python -m tdhd_rl.train takes it from the dataset), got {self.tracked_dim!r}."
+                )
+        elif self.tracked_dim is not None:
+            raise ValueError(f"tracked_dim={self.tracked_dim!r} is only read with 'state' in the observation mode, "
+                             f"got observation={self.observation!r}: leave it None.")
         if self.normalization not in ("zscore", "quantile"):
             raise ValueError(f"normalization must be 'zscore' or 'quantile', got {self.normalization!r}.")
         for name in ("action_dim", "state_dim", "horizon", "width", "expert_width", "depth", "heads",
-                     "head_dim", "num_steps", "num_samples", "max_text_tokens", "state_bins"):
+                     "head_dim", "num_steps", "num_samples", "max_text_tokens", "state_bins", "tracked_group"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
@@ -85,12 +108,33 @@ class PolicyConfig:
             bad = [d for d in dims if not 0 <= d < size]
             if bad or len(set(dims)) != len(dims):
                 raise ValueError(f"{name} must be distinct indices in [0, {size}), got {list(dims)}.")
-        if not self.cameras:
+        if self.reads_image and not self.cameras:
             raise ValueError("the policy needs at least one camera.")
         if min(self.image_size) < 2 ** len(self.stem_channels):
             raise ValueError(f"image_size {self.image_size} is too small for {len(self.stem_channels)} stride-2 convs.")
         if not self.eps > 0:
             raise ValueError(f"eps must be positive, got {self.eps!r}.")
+
+    @property
+    def reads_image(self) -> bool:
+        """Whether the policy reads the camera views (``"image"`` in :attr:`observation`)."""
+        return "image" in observation_groups(self.observation)
+
+    @property
+    def reads_state(self) -> bool:
+        """Whether the policy reads the tracked object state (``"state"`` in :attr:`observation`)."""
+        return "state" in observation_groups(self.observation)
+
+    @property
+    def tracked_tokens(self) -> int:
+        """Prefix tokens of the tracked state: ``ceil(tracked_dim / tracked_group)`` (0 without it)."""
+        return -(-self.tracked_dim // self.tracked_group) if self.reads_state else 0
+
+    def observation_keys(self) -> list:
+        """The observation entries of the groups this policy reads (beside the state and the
+        instruction, which every mode has): each camera's image key and/or ``keys.TRACKED``."""
+        return ([keys.camera_key(c) for c in self.cameras] if self.reads_image else []) + (
+            [keys.TRACKED] if self.reads_state else [])
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -19,7 +19,7 @@ from tdhd_rl.modules.sampler import FlowMatchingSampler
 from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl._validation import check_int
 
-__all__ = ["PADDING_MODES", "FlowMatchingLoss", "FlowMatchingPolicy", "load_policy", "make_policy", "save_policy"]
+__all__ = ["PADDING_MODES", "FlowMatchingLoss", "FlowMatchingPolicy", "checkpoint_config", "load_policy", "make_policy", "save_policy"]
 
 
 class FlowMatchingPolicy(TensorDictSequential):
@@ -60,6 +60,11 @@ class FlowMatchingPolicy(TensorDictSequential):
         return self.encoder.tokenizer
 
     @property
+    def observation(self) -> str:
+        """The observation mode it reads (``config.observation``: "image", "state", "image+state")."""
+        return self.config.observation
+
+    @property
     def horizon(self) -> int:
         """Chunk length H (``config.horizon``)."""
         return self.config.horizon
@@ -97,12 +102,15 @@ def make_policy(
     *,
     action_stats: dict | None = None,
     state_stats: dict | None = None,
+    tracked_stats: dict | None = None,
     tokenizer: InstructionTokenizer | None = None,
     seed: int | None = None,
     pretrained_stem: nn.Module | None = None,
 ) -> FlowMatchingPolicy:
     """Build the policy. ``config`` may be a :class:`PolicyConfig` or a dict of its fields (a
-    Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization. ``tokenizer``
+    Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization;
+    ``tracked_stats`` (of ``("observation", "tracked")``) only with "state" in
+    ``config.observation``. ``tokenizer``
     (required) is the vocabulary of the instructions the policy will read: it is part of the
     policy (a checkpoint stores it; training builds it from the demonstrations' instructions),
     so the policy never embeds ids from another vocabulary. For the task suites:
@@ -121,7 +129,10 @@ def make_policy(
         )
     state_norm = Normalizer(config.state_dim, config.normalization, state_stats)
     action_norm = Normalizer(config.action_dim, config.normalization, action_stats)
-    encoder = PrefixEncoder(config, tokenizer, state_norm, pretrained_stem=pretrained_stem)
+    if tracked_stats is not None and not config.reads_state:
+        raise ValueError(f"tracked_stats given but observation={config.observation!r} does not read the tracked state.")
+    tracked_norm = Normalizer(config.tracked_dim, config.normalization, tracked_stats) if config.reads_state else None
+    encoder = PrefixEncoder(config, tokenizer, state_norm, tracked_normalizer=tracked_norm, pretrained_stem=pretrained_stem)
     generator = torch.Generator()
     if seed is not None:
         generator.manual_seed(seed)
@@ -192,7 +203,8 @@ class FlowMatchingLoss(nn.Module):
 
 # -- checkpoints ------------------------------------------------------------------------------------
 def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | None = None) -> Path:
-    """Write config, tokenizer vocabulary, normalization stats and weights (atomically).
+    """Write config (its observation mode and tracked_dim included), tokenizer vocabulary,
+    normalization stats (of the tracked state too, in the state modes) and weights (atomically).
 
     The file holds tensors, numbers, strings, lists and dicts only, so :func:`load_policy` reads
     it with ``torch.load(weights_only=True)``: no arbitrary pickle on load. Its tensors are on
@@ -204,6 +216,7 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
         "tokenizer": {"words": list(policy.tokenizer.words), "length": policy.tokenizer.length},
         "action_stats": on_cpu(policy.action_normalizer.stats()),
         "state_stats": on_cpu(policy.encoder.state_normalizer.stats()),
+        "tracked_stats": None if policy.encoder.tracked_normalizer is None else on_cpu(policy.encoder.tracked_normalizer.stats()),
         "state_dict": on_cpu(policy.state_dict()),
         "extra": extra or {},
     }
@@ -214,15 +227,29 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
 
 def load_policy(path: str | Path, *, pretrained_stem: nn.Module | None = None) -> FlowMatchingPolicy:
     """Rebuild a policy saved by :func:`save_policy`. A policy trained with a pretrained stem
-    needs the same (untrained) stem module passed again; its weights come from the file."""
-    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if payload.get("format") != "tdhd_rl.policy/1":
-        raise ValueError(f"{path}: not a tdhd_rl policy checkpoint (format {payload.get('format')!r}).")
+    needs the same (untrained) stem module passed again; its weights come from the file. A
+    checkpoint written before the observation modes (no ``observation`` in its config) reads
+    ``"image"``."""
+    payload = _read_checkpoint(path)
     tok = payload["tokenizer"]
     tokenizer = InstructionTokenizer(tok["words"], length=tok["length"])
     policy = make_policy(
         PolicyConfig(**payload["config"]), action_stats=payload["action_stats"],
-        state_stats=payload["state_stats"], tokenizer=tokenizer, pretrained_stem=pretrained_stem,
+        state_stats=payload["state_stats"], tracked_stats=payload.get("tracked_stats"), tokenizer=tokenizer,
+        pretrained_stem=pretrained_stem,
     )
     policy.load_state_dict(payload["state_dict"])
     return policy
+
+
+def _read_checkpoint(path) -> dict:
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if payload.get("format") != "tdhd_rl.policy/1":
+        raise ValueError(f"{path}: not a tdhd_rl policy checkpoint (format {payload.get('format')!r}).")
+    return payload
+
+
+def checkpoint_config(path: str | Path) -> PolicyConfig:
+    """The :class:`PolicyConfig` a checkpoint was saved with, without building the policy (an
+    app that only needs its observation mode, e.g. to build the env it needs)."""
+    return PolicyConfig(**_read_checkpoint(path)["config"])

@@ -1,5 +1,7 @@
-"""The prefix encoder: camera views + instruction (+ discretized state for pi05) -> per-layer KV cache."""
+"""The prefix encoder: camera views and/or tracked state + instruction (+ discretized state for pi05) -> per-layer KV cache."""
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -12,7 +14,7 @@ from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import EncoderLayer, PrefixKV
 from tdhd_rl.modules.normalization import Normalizer
 
-__all__ = ["ConvStem", "SpatialSoftmax", "PrefixEncoder", "instruction_texts"]
+__all__ = ["ConvStem", "SpatialSoftmax", "PrefixEncoder", "TrackedStateTokens", "instruction_texts"]
 
 
 class SpatialSoftmax(nn.Module):
@@ -63,6 +65,35 @@ class ConvStem(nn.Module):
         return torch.cat([tokens, self.kp_proj(self.keypoints(x)) + self.kp_embed], dim=1)
 
 
+class TrackedStateTokens(nn.Module):
+    """The normalized tracked state ``[N, D]`` as ``ceil(D / group)`` prefix tokens: the vector
+    split into consecutive groups of ``group`` dims (the last one zero-padded), each group
+    through its own linear map to ``width``; the bias of each map is a learned embedding of
+    which group it is. With ``group = 3`` a token is one tracked point (needle midpoint, a tip,
+    the lesion point): attention then relates points to one another and to the action tokens.
+
+    ``stale`` (zero at initialization, so a policy never trained on dropouts ignores them) is
+    added to every tracked token of a row whose ``("observation", "tracked_valid")`` is False:
+    the tracker missed its last refresh and the values are its last report."""
+
+    def __init__(self, dim: int, group: int, width: int):
+        super().__init__()
+        self.dim, self.group = dim, group
+        self.num_tokens = -(-dim // group)
+        bound = 1.0 / math.sqrt(group)  # nn.Linear's default initialization, per group
+        self.weight = nn.Parameter(torch.empty(self.num_tokens, group, width).uniform_(-bound, bound))
+        self.embed = nn.Parameter(torch.randn(self.num_tokens, width) * 0.02)
+        self.stale = nn.Parameter(torch.zeros(width))
+
+    def forward(self, tracked: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """``[N, D]`` (and ``[N]`` bool) -> ``[N, num_tokens, width]``."""
+        x = nn.functional.pad(tracked, (0, self.num_tokens * self.group - self.dim)).unflatten(-1, (self.num_tokens, self.group))
+        tokens = torch.einsum("ngi,giw->ngw", x, self.weight) + self.embed
+        if valid is not None:
+            tokens = tokens + (~valid).to(tokens.dtype)[:, None, None] * self.stale
+        return tokens
+
+
 def instruction_texts(tensordict: TensorDictBase, key=keys.INSTRUCTION) -> list[str]:
     value = tensordict.get(key, None)
     if value is None:
@@ -84,14 +115,19 @@ def instruction_texts(tensordict: TensorDictBase, key=keys.INSTRUCTION) -> list[
 
 
 class PrefixEncoder(TensorDictModuleBase):
-    """Tokenize the views, the instruction and (pi05) the state; run the prefix transformer once;
-    write every layer's keys and values (the prefix KV cache) for the action expert.
+    """Tokenize the groups the policy reads (camera views, tracked state: ``config.observation``),
+    the instruction and (pi05) the state; run the prefix transformer once; write every layer's
+    keys and values (the prefix KV cache) for the action expert.
 
-    Reads ``("observation", "image", <camera>)`` uint8 ``[*B, 3, H, W]`` for each configured
-    camera, ``"language_instruction"`` and ``("observation", "state")``. Writes
-    ``("policy", "prefix_kv")``, ``("policy", "prefix_mask")`` and ``("policy", "state")``
-    (normalized). An optional ``pretrained_stem`` (an ``nn.Module`` mapping ``[N, 3, H, W]``
-    uint8 to ``[N, tokens, width]``, loaded from local files) replaces the conv stem.
+    Reads ``"language_instruction"``, ``("observation", "state")`` and, by observation mode,
+    ``("observation", "image", <camera>)`` uint8 ``[*B, 3, H, W]`` for each configured camera
+    (``"image"``) and ``("observation", "tracked")`` ``[*B, D]`` with, if present,
+    ``("observation", "tracked_valid")`` ``[*B, 1]`` (``"state"``). Writes ``("policy",
+    "prefix_kv")``, ``("policy", "prefix_mask")`` and ``("policy", "state")`` (normalized). The
+    prefix is ``[image tokens | text tokens | tracked tokens | pi05 state tokens]``, the groups
+    the mode lacks left out; without images no conv stem is built. An optional
+    ``pretrained_stem`` (an ``nn.Module`` mapping ``[N, 3, H, W]`` uint8 to ``[N, tokens,
+    width]``, loaded from local files) replaces the conv stem.
     """
 
     def __init__(
@@ -100,35 +136,58 @@ class PrefixEncoder(TensorDictModuleBase):
         tokenizer: InstructionTokenizer,
         state_normalizer: Normalizer,
         *,
+        tracked_normalizer: Normalizer | None = None,
         pretrained_stem: nn.Module | None = None,
     ):
         super().__init__()
         cfg = self.config = config
         self.tokenizer = tokenizer
         self.state_normalizer = state_normalizer
-        self.in_keys = [keys.camera_key(c) for c in cfg.cameras] + [keys.INSTRUCTION, keys.STATE]
+        #: the entries a forward needs (the optional ("observation", "tracked_valid") is not one)
+        self.required_keys = cfg.observation_keys() + [keys.INSTRUCTION, keys.STATE]
+        self.in_keys = self.required_keys + ([keys.TRACKED_VALID] if cfg.reads_state else [])
         self.out_keys = [keys.KV_CACHE, keys.PREFIX_MASK, keys.NORM_STATE]
-        self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view, cfg.keypoints_per_view)
-        self.image_tokens = cfg.tokens_per_view + cfg.keypoints_per_view  #: per view
-        self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), self.image_tokens, cfg.width))
+        # created in the order of the image-only encoder, so that one built from a seed has the
+        # weights it had before the observation modes existed
+        if cfg.reads_image:
+            self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view, cfg.keypoints_per_view)
+            self.image_tokens = cfg.tokens_per_view + cfg.keypoints_per_view  #: per view
+            self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), self.image_tokens, cfg.width))
+        elif pretrained_stem is not None:
+            raise ValueError(f"a pretrained_stem encodes camera views, which observation={cfg.observation!r} does not read.")
+        else:
+            self.stem, self.image_tokens, self.view_embed = None, 0, None
         self.text_embed = nn.Embedding(tokenizer.vocab_size, cfg.width)
         self.text_pos = nn.Parameter(torch.zeros(cfg.max_text_tokens, cfg.width))
         if cfg.variant == "pi05":
             self.state_embed = nn.Embedding(cfg.state_bins, cfg.width)
             self.state_pos = nn.Parameter(torch.zeros(cfg.state_dim, cfg.width))
         for p in (self.view_embed, self.text_pos) + ((self.state_pos,) if cfg.variant == "pi05" else ()):
-            nn.init.normal_(p, std=0.02)
+            if p is not None:
+                nn.init.normal_(p, std=0.02)
         # depth - 1 full layers, each giving the keys/values of its input, and a last key/value
         # projection of their output: the expert's layer l attends to the prefix at depth l
         self.layers = nn.ModuleList(
             EncoderLayer(cfg.width, cfg.heads, cfg.head_dim, cfg.mlp_ratio) for _ in range(cfg.depth - 1)
         )
         self.last_kv = PrefixKV(cfg.width, cfg.heads, cfg.head_dim)
+        if cfg.reads_state:
+            self.tracked_normalizer = tracked_normalizer or Normalizer(cfg.tracked_dim, cfg.normalization)
+            if self.tracked_normalizer.mean.shape != (cfg.tracked_dim,):
+                raise ValueError(f"tracked_normalizer has {self.tracked_normalizer.mean.shape[0]} dims, tracked_dim is {cfg.tracked_dim}.")
+            self.tracked_embed = TrackedStateTokens(cfg.tracked_dim, cfg.tracked_group, cfg.width)
+        elif tracked_normalizer is not None:
+            raise ValueError(f"tracked_normalizer given but observation={cfg.observation!r} does not read the tracked state.")
+        else:
+            self.tracked_normalizer, self.tracked_embed = None, None
 
     @property
     def num_prefix_tokens(self) -> int:
+        """T_p: image tokens (``"image"`` modes) + ``max_text_tokens`` + tracked tokens
+        (``"state"`` modes) + the pi05 state tokens."""
         cfg = self.config
-        return len(cfg.cameras) * self.image_tokens + cfg.max_text_tokens + (cfg.state_dim if cfg.variant == "pi05" else 0)
+        return (len(cfg.cameras) * self.image_tokens * cfg.reads_image + cfg.max_text_tokens + cfg.tracked_tokens
+                + (cfg.state_dim if cfg.variant == "pi05" else 0))
 
     def _images(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
         cfg, views = self.config, []
@@ -149,6 +208,17 @@ class PrefixEncoder(TensorDictModuleBase):
         tokens = self.stem(images.flatten(0, 1)).unflatten(0, (batch, len(cfg.cameras)))
         return (tokens + self.view_embed).flatten(1, 2)
 
+    def _tracked(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
+        cfg = self.config
+        tracked = tensordict.get(keys.TRACKED, None)
+        if tracked is None:
+            raise KeyError(f"the policy (observation={cfg.observation!r}) needs the tracked object state at {keys.TRACKED!r}.")
+        if tracked.shape[-1] != cfg.tracked_dim:
+            raise ValueError(f"{keys.TRACKED}: expected [*B, {cfg.tracked_dim}] (tracked_dim), got {tuple(tracked.shape)}.")
+        tracked = self.tracked_normalizer.normalize(tracked.reshape(batch, cfg.tracked_dim).float())
+        valid = tensordict.get(keys.TRACKED_VALID, None)  # absent: every report is fresh
+        return self.tracked_embed(tracked, None if valid is None else valid.reshape(batch).bool())
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         batch_shape = tensordict.batch_size
@@ -159,8 +229,15 @@ class PrefixEncoder(TensorDictModuleBase):
             raise ValueError(f"got {len(texts)} instructions for a batch of {n}.")
         ids = torch.stack([torch.from_numpy(self.tokenizer.encode(t, strict=True)) for t in texts]).to(state.device)
         ids = ids[:, : cfg.max_text_tokens]
-        parts = [self._images(tensordict, n), self.text_embed(ids) + self.text_pos[: ids.shape[1]]]
-        masks = [torch.ones(n, len(cfg.cameras) * self.image_tokens, dtype=torch.bool, device=state.device), ids != 0]
+        parts, masks = [], []
+        if cfg.reads_image:
+            parts.append(self._images(tensordict, n))
+            masks.append(torch.ones(n, len(cfg.cameras) * self.image_tokens, dtype=torch.bool, device=state.device))
+        parts.append(self.text_embed(ids) + self.text_pos[: ids.shape[1]])
+        masks.append(ids != 0)
+        if cfg.reads_state:
+            parts.append(self._tracked(tensordict, n))
+            masks.append(torch.ones(n, cfg.tracked_tokens, dtype=torch.bool, device=state.device))
         norm_state = self.state_normalizer.normalize(state)
         if cfg.variant == "pi05":
             # pi0.5 puts the state in the prompt as discretized tokens (256 bins over [-1, 1])

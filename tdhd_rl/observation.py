@@ -1,0 +1,66 @@
+"""Observation modes: which groups of entries an env publishes and a policy reads.
+
+``"image"`` is the three camera views (the VLA path the paper evaluates), ``"state"`` the
+tracked object state a tracker reports (``keys.TRACKED``, ``keys.TRACKED_VALID``; no camera
+rendered) and ``"image+state"`` both. Proprioception (``keys.STATE``) and the instruction are
+there in every mode. A policy checkpoint records the mode it reads
+(:attr:`tdhd_rl.modules.PolicyConfig.observation`); the apps build the env a checkpoint needs
+from it (:func:`env_observation`).
+
+>>> observation_groups("image+state")
+('image', 'state')
+>>> env_observation("state", None, checkpoint="p.pt")
+'state'
+>>> env_observation("state", "image+state", checkpoint="p.pt")   # more than it reads is fine
+'image+state'
+>>> env_observation("state", "image", checkpoint="p.pt")
+Traceback (most recent call last):
+...
+ValueError: checkpoint p.pt reads observation 'state' but env.observation='image' has no 'state' (the tracked object state): set env.observation=state, or leave it unset (null): the checkpoint's mode is the default.
+"""
+from __future__ import annotations
+
+__all__ = ["GROUPS", "OBSERVATION_MODES", "check_observation_mode", "env_observation", "observation_groups", "union_mode"]
+
+GROUPS = ("image", "state")  #: the optional groups, in the order a mode's name lists them
+OBSERVATION_MODES = ("image", "state", "image+state")
+_DESCRIBED = {"image": "the camera views", "state": "the tracked object state"}
+
+
+def check_observation_mode(mode, *, name: str = "observation") -> str:
+    """``mode`` if it is one of :data:`OBSERVATION_MODES`, else a ``ValueError`` naming ``name``."""
+    if mode not in OBSERVATION_MODES:
+        raise ValueError(f"{name} must be one of {OBSERVATION_MODES}, got {mode!r}.")
+    return mode
+
+
+def observation_groups(mode: str) -> tuple[str, ...]:
+    """The groups of ``mode``: ``("image",)``, ``("state",)`` or ``("image", "state")``."""
+    check_observation_mode(mode)
+    return tuple(g for g in GROUPS if g in mode.split("+"))
+
+
+def union_mode(*modes: str) -> str:
+    """The smallest mode that holds every group of ``modes``."""
+    groups = {g for m in modes for g in observation_groups(m)}
+    return "+".join(g for g in GROUPS if g in groups)
+
+
+def env_observation(policy_mode: str, env_mode: str | None, *, checkpoint, key: str = "env.observation") -> str:
+    """The observation mode of the env a checkpoint reading ``policy_mode`` runs in.
+
+    ``env_mode`` None (not set): the checkpoint's own mode. Set: it must hold every group the
+    checkpoint reads (a superset is fine: the policy ignores the rest), else a ``ValueError``
+    naming both sides."""
+    check_observation_mode(policy_mode, name=f"the observation mode of checkpoint {checkpoint}")
+    if env_mode is None:
+        return policy_mode
+    check_observation_mode(env_mode, name=key)
+    missing = [g for g in observation_groups(policy_mode) if g not in observation_groups(env_mode)]
+    if missing:
+        lacks = " and ".join(f"{g!r} ({_DESCRIBED[g]})" for g in missing)
+        raise ValueError(
+            f"checkpoint {checkpoint} reads observation {policy_mode!r} but {key}={env_mode!r} has no {lacks}: "
+            f"set {key}={policy_mode}, or leave it unset (null): the checkpoint's mode is the default."
+        )
+    return env_mode
