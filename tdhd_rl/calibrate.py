@@ -2,7 +2,8 @@
 
 The paper gives no values for ``theta_abs`` and ``r_thresh``; their scale depends on the policy,
 the noise scale ``eps`` and the action normalization. This app runs the policy with ``K = 2`` on
-observations of the held-out split of the demonstrations, measures the step-wise divergence of
+observations of the held-out split of the demonstrations (which must carry what the
+checkpoint's observation mode reads: the views, the tracked state), measures the step-wise divergence of
 every chunk, takes the ``quantile`` of each rule's statistic over steps ``1 <= i < s_max``
 (:func:`~tdhd_rl.transforms.calibrate_thresholds`) and writes a strategy YAML that
 ``python -m tdhd_rl.evaluate strategy=<name>`` uses (put it in ``conf/strategy/``). It prints
@@ -26,6 +27,7 @@ from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.config_schema import CalibrateConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.modules import load_policy
+from tdhd_rl.observation import require_entries
 from tdhd_rl.transforms import TDHDTransform, calibrate_thresholds, samples_divergence, select_horizon
 
 log = logging.getLogger(__name__)
@@ -79,6 +81,10 @@ def calibrate(cfg) -> dict:
     if not files:
         raise FileNotFoundError(f"no {cfg['split']} episodes of {list(cfg['tasks'])} under {cfg['data_dir']}.")
     dataset = EpisodeDataset(files, policy.config.horizon)
+    require_entries(dataset.buffer[:1].keys(True, True), policy.config.observation_keys(),
+                    reader=f"checkpoint {cfg['checkpoint']} (observation {policy.observation!r})",
+                    source=f"the dataset {cfg['data_dir']} ({cfg['split']} split of {list(cfg['tasks'])})",
+                    hint="calibrate on demonstrations recorded in an observation mode that has it")
     generator = torch.Generator().manual_seed(cfg["seed"])
     divergences = []
     with tqdm(total=cfg["observations"], desc="measuring divergence", unit="obs") as bar:

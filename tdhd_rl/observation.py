@@ -20,7 +20,8 @@ ValueError: checkpoint p.pt reads observation 'state' but env.observation='image
 """
 from __future__ import annotations
 
-__all__ = ["GROUPS", "OBSERVATION_MODES", "check_observation_mode", "env_observation", "observation_groups", "union_mode"]
+__all__ = ["GROUPS", "OBSERVATION_MODES", "check_env_serves", "check_observation_mode", "env_observation", "observation_groups", "require_entries",
+           "union_mode"]
 
 GROUPS = ("image", "state")  #: the optional groups, in the order a mode's name lists them
 OBSERVATION_MODES = ("image", "state", "image+state")
@@ -64,3 +65,30 @@ def env_observation(policy_mode: str, env_mode: str | None, *, checkpoint, key: 
             f"set {key}={policy_mode}, or leave it unset (null): the checkpoint's mode is the default."
         )
     return env_mode
+
+
+def require_entries(available, needed, *, reader: str, source: str, hint: str = "") -> None:
+    """A ``ValueError`` naming ``source`` (a dataset, an env) and every entry of ``needed`` that
+    is not in ``available`` (its keys), when ``reader`` (a policy config, a checkpoint) needs it.
+
+    >>> require_entries([("observation", "state")], [("observation", "tracked")],
+    ...                 reader="policy.observation='state'", source="the dataset data/needle")
+    Traceback (most recent call last):
+    ...
+    ValueError: policy.observation='state' reads ('observation', 'tracked') but the dataset data/needle has no such entry.
+    """
+    have = set(available)
+    missing = [k for k in needed if k not in have]
+    if missing:
+        entries = ", ".join(map(str, missing))
+        raise ValueError(f"{reader} reads {entries} but {source} has no such entr{'y' if len(missing) == 1 else 'ies'}"
+                         f"{': ' + hint if hint else ''}.")
+
+
+def check_env_serves(env, config, *, checkpoint, observation: str) -> None:
+    """A ``ValueError`` when ``env`` (built with ``observation``) publishes no entry the policy of
+    ``checkpoint`` (its :class:`~tdhd_rl.modules.PolicyConfig` ``config``) reads: an env that
+    ignored the mode it was asked for fails here, before the first chunk."""
+    require_entries(env.observation_spec.keys(True, True), config.observation_keys(),
+                    reader=f"checkpoint {checkpoint} (observation {config.observation!r})",
+                    source=f"the env it was given (observation={observation!r})")

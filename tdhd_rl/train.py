@@ -1,7 +1,8 @@
 """Offline behaviour cloning of the flow-matching policy: ``python -m tdhd_rl.train``.
 
 Reads the train split of the HDF5 demonstrations, computes normalization statistics once (they
-go into the checkpoint), trains with AdamW and an EMA of the weights, reports a validation loss
+go into the checkpoint; of the tracked object state too with ``policy.observation=state`` or
+``image+state``, whose ``tracked_dim`` comes from the data), trains with AdamW and an EMA of the weights, reports a validation loss
 on the test split, logs with torchrl's CSV logger, writes atomic checkpoints, and resumes the
 same run (same data order, same noise) from its last checkpoint. ``device=cuda`` puts the
 policy, the loss and each batch on the GPU; the replay buffer is sampled and augmented on the
@@ -28,6 +29,7 @@ from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.policy import PADDING_MODES
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, make_policy, save_policy
+from tdhd_rl.observation import check_observation_mode, require_entries
 
 log = logging.getLogger(__name__)
 CHECKPOINT = "checkpoint.pt"
@@ -97,7 +99,11 @@ class Trainer:
         test_files = episode_files(cfg["data_dir"], cfg["tasks"], "test")
         self.test_set = EpisodeDataset(test_files, horizon, stride=cfg["stride"]) if test_files else None
         texts = self.train_set.instructions + (self.test_set.instructions if self.test_set else [])
-        config = PolicyConfig(**{k: v for k, v in policy_cfg.items() if k != "_target_"})
+        policy_cfg = {k: v for k, v in policy_cfg.items() if k != "_target_"}
+        tracked = self._check_observation(policy_cfg)
+        if tracked is not None:
+            policy_cfg["tracked_dim"] = tracked.shape[-1]
+        config = PolicyConfig(**policy_cfg)
         if cfg.get("init_from"):
             # fine-tuning: weights, statistics and vocabulary of a trained policy
             self.policy = _init_from(cfg["init_from"], config)
@@ -113,6 +119,7 @@ class Trainer:
                 config,
                 action_stats=compute_stats(targets),
                 state_stats=compute_stats(self.train_set.states()),
+                tracked_stats=None if tracked is None else compute_stats(tracked),
                 tokenizer=InstructionTokenizer(texts),
                 seed=cfg["seed"],
             )
@@ -125,6 +132,27 @@ class Trainer:
         if cfg["resume"] and (self.out / CHECKPOINT).exists():
             self._load()
         self.logger = make_logger(cfg.get("logger", "csv"), self.out)
+
+    def _check_observation(self, policy_cfg: dict):
+        """Fail, naming the dataset and the entry, when the data lacks a group the policy's
+        observation mode reads; return the training set's tracked states ``[N, D]`` (None
+        without "state" in the mode), whose D is the policy's ``tracked_dim``."""
+        cfg = self.cfg
+        mode = check_observation_mode(policy_cfg.get("observation", "image"), name="policy.observation")
+        needed = PolicyConfig(**{**policy_cfg, "tracked_dim": 1 if "state" in mode else None}).observation_keys()
+        for split, data in (("train", self.train_set), ("test", self.test_set)):
+            if data is not None:
+                require_entries(data.buffer[:1].keys(True, True), needed, reader=f"policy.observation={mode!r}",
+                                source=f"the dataset {cfg['data_dir']} ({split} split of {list(cfg['tasks'])})",
+                                hint="collect demonstrations in an observation mode that records it")
+        if "state" not in mode:
+            return None
+        tracked = self.train_set.buffer[:].get(keys.TRACKED).float()
+        given = policy_cfg.get("tracked_dim")
+        if given is not None and given != tracked.shape[-1]:
+            raise ValueError(f"policy.tracked_dim={given} but the dataset {cfg['data_dir']} has {keys.TRACKED} of size "
+                             f"{tracked.shape[-1]}: leave policy.tracked_dim null (it is taken from the dataset).")
+        return tracked
 
     # -- checkpoints --------------------------------------------------------------------------
     def _state(self) -> dict:
@@ -145,6 +173,13 @@ class Trainer:
 
     def _load(self) -> None:
         state = torch.load(self.out / CHECKPOINT, map_location="cpu", weights_only=True)
+        theirs = OmegaConf.to_container(OmegaConf.create(state["config"]), resolve=False).get("policy") or {}
+        mine = self.cfg["policy"]
+        differ = {k: (mine.get(k), theirs.get(k)) for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)}
+        if differ:
+            # e.g. policy=pi0_state in the out_dir of an image run (out_dir defaults to runs/<variant>_<suite>)
+            raise ValueError(f"out_dir={self.out} holds a run of another policy config; (this run, that run): {differ}. "
+                             f"Set out_dir to a new folder (or resume=false to start over there).")
         self.policy.load_state_dict(state["policy"])
         self.ema.load_state_dict(state["ema"])
         self.optim.load_state_dict(state["optim"])
