@@ -21,6 +21,9 @@ hold_steps: 1               # inference latency: the arm holds its last command 
 threads: 2
 device: cpu                 # or cuda (cuda:0): the policy on the GPU; the envs and the execution stack stay on the CPU
 out_dir: ${hydra:runtime.output_dir}
+env:
+  observation: null         # null: the checkpoint's observation mode (image, state, image+state); one
+                            # that lacks a group the checkpoint reads is an error naming both
 video:                      # multi-view GIFs of env 0's first episodes, in out_dir/videos
   episodes: 2               # 0: none
   every: 2                  # keep every 2nd control step (15 fps)

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import CollectConfig, checked
+from tdhd_rl.observation import check_env_serves, union_mode
 
 log = logging.getLogger(__name__)
 _ENVS: dict = {}  #: per worker process: task -> env
@@ -43,10 +44,13 @@ def collect_one(job: tuple) -> dict:
     torch.set_num_threads(1)
     env = _ENVS.get(task)
     if env is None:
-        env = _ENVS[task] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]))
+        env = _ENVS[task] = make_env(task, privileged=True, image_size=tuple(cfg["image_size"]), **_env_observation(cfg))
     expert = make_expert(env)
     takeover = cfg["takeover"]
     chunk_policy = _takeover_policy(takeover) if takeover["checkpoint"] else None
+    if chunk_policy is not None:
+        check_env_serves(env, chunk_policy.module[0].config, checkpoint=takeover["checkpoint"],
+                         observation=_env_observation(cfg).get("observation", "image"))
     for attempt in range(int(cfg["max_attempts"])):
         seed = episode_seed(cfg, task_index, attempt, index)
         env.set_seed(seed)
@@ -76,6 +80,16 @@ def collect_one(job: tuple) -> dict:
             )
             return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
+
+
+def _env_observation(cfg) -> dict:
+    """``make_env``'s observation mode: what the collection records ("image" unless ``cfg`` says
+    otherwise) joined with what the takeover checkpoint reads (``takeover.observation``, set
+    by :func:`validate` from the checkpoint), so the learned policy sees what it was trained
+    on. Empty for "image", every env's default."""
+    takeover = cfg["takeover"].get("observation")
+    mode = union_mode(cfg.get("observation") or "image", *([takeover] if takeover else []))
+    return {} if mode == "image" else {"observation": mode}
 
 
 def _takeover_policy(takeover: dict):
@@ -116,6 +130,7 @@ def validate(cfg) -> dict:
     """The config checked (types and ranges: :class:`~tdhd_rl.config_schema.CollectConfig`; the
     suite's tasks and the takeover settings here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
+    from tdhd_rl.modules import checkpoint_config
 
     cfg = checked(CollectConfig, cfg)
     try:
@@ -128,6 +143,8 @@ def validate(cfg) -> dict:
             raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
         if perturb["rate"] > 0 or perturb["start_steps"] > 0:
             raise ValueError("takeover.checkpoint and perturb.* both set: choose one way of leaving the expert's path.")
+        # the env the workers build serves the groups the checkpoint reads (_env_observation)
+        takeover["observation"] = checkpoint_config(takeover["checkpoint"]).observation
         limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
         takeover["max_step"] = limits  # per task from here on
         for task in cfg["tasks"]:

@@ -87,9 +87,15 @@ class VideoConfig:
         _at_least("video.scale", self.scale, 1)
 
 
+def _env_observation_unset() -> dict:
+    # evaluate builds the env the checkpoint reads: env.observation null is the checkpoint's mode
+    return {"observation": None}
+
+
 @dataclass
 class EvaluateConfig:
-    env: Any = None  #: the env group (conf/env/*.yaml)
+    #: the env group (conf/env/*.yaml); ``observation`` null: the checkpoint's observation mode
+    env: Any = field(default_factory=_env_observation_unset)
     strategy: Any = None  #: the strategy group (conf/strategy/*.yaml)
     checkpoint: str = "runs/pi0_needle/policy.pt"
     episodes: int = 50
@@ -117,7 +123,9 @@ class EvaluateConfig:
 # -- deploy -----------------------------------------------------------------------------------
 @dataclass
 class DeployConfig:
-    env: Any = None  #: the hardware env (conf/env/hardware.yaml)
+    #: the hardware env (conf/env/hardware.yaml); ``+env.observation`` (unset: the checkpoint's
+    #: observation mode) is taken out before the env is built
+    env: Any = None
     strategy: Any = None
     checkpoint: str = "checkpoints/pi0_needle.pt"
     episodes: int = 1

@@ -23,6 +23,7 @@ from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import DeployConfig, checked
 from tdhd_rl.modules import load_policy
+from tdhd_rl.observation import check_env_serves, env_observation
 from tdhd_rl.transforms import execution_stack
 
 log = logging.getLogger(__name__)
@@ -37,13 +38,24 @@ def validate(cfg) -> dict:
 
 
 def build(cfg: dict):
-    """(env under the execution stack: executor + unnormalizer + strategy, policy)."""
+    """(env under the execution stack: executor + unnormalizer + strategy, policy).
+
+    The env's observation mode is ``+env.observation``, or the checkpoint's when it is unset or
+    null; one that lacks a group the checkpoint reads fails, naming both."""
     policy = load_policy(cfg["checkpoint"]).eval()
     strategy = instantiate(cfg["strategy"])
     env_cfg = dict(cfg["env"])
-    if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
+    observation = env_observation(policy.observation, env_cfg.pop("observation", None), checkpoint=cfg["checkpoint"])
+    if policy.config.reads_image and tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
         raise ValueError(f"env.image_size {tuple(env_cfg['image_size'])} differs from the policy's {tuple(policy.config.image_size)}")
+    if observation != "image":
+        env_cfg["observation"] = observation  # "image" is every env's default
     base = instantiate(env_cfg, _convert_="all")
+    try:
+        check_env_serves(base, policy.config, checkpoint=cfg["checkpoint"], observation=observation)
+    except BaseException:
+        base.close()
+        raise
     env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
     return env, policy
 

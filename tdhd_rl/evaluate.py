@@ -35,6 +35,7 @@ from tdhd_rl.config_schema import EvaluateConfig, checked
 from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
+from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
 from tdhd_rl.transforms import MultiViewVideo, execution_stack
 
 log = logging.getLogger(__name__)
@@ -52,37 +53,52 @@ def validate(cfg) -> dict:
     return cfg
 
 
-def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path):
-    """One suite env; under a :class:`MultiViewVideo` recorder when it records episodes (env 0)."""
+def _make_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, serves: dict | None = None):
+    """One suite env; under a :class:`MultiViewVideo` recorder when it records episodes (env 0).
+    ``serves``: ``check_env_serves``'s arguments, the policy it must serve."""
     env = make_env(name, seed=seed, **env_cfg)
+    if serves:
+        check_env_serves(env, **serves)
     if not video.get("episodes", 0):
         return env
     return TransformedEnv(env, MultiViewVideo(video_dir, episodes=video["episodes"], every=video.get("every", 2),
                                               scale=video.get("scale", 2), prefix="env0_episode"))
 
 
-def _worker_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, stack, threads: int):
+def _worker_env(name: str, *, seed: int, env_cfg: dict, video: dict, video_dir: Path, stack, threads: int,
+                serves: dict | None = None):
     """One unbatched env under its own copy of the execution stack: a MultiSyncCollector worker's env."""
     torch.set_num_threads(threads)
-    base = _make_env(name, seed=seed, env_cfg=env_cfg, video=video, video_dir=video_dir)
+    base = _make_env(name, seed=seed, env_cfg=env_cfg, video=video, video_dir=video_dir, serves=serves)
     return TransformedEnv(base, stack)
 
 
 def build(cfg: dict, policy):
-    """The strategy, and the env makers (one per env) with their settings."""
+    """The strategy, and the env makers (one per env) with their settings.
+
+    The env's observation mode is ``env.observation``, or the checkpoint's when it is null (the
+    default); one that lacks a group the checkpoint reads fails here, naming both."""
     strategy = instantiate(cfg["strategy"])  # validates its arguments before any env exists
-    env_cfg = {k: v for k, v in cfg["env"].items() if k not in ("_target_", "name", "seed")}
-    if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
-        raise ValueError(
-            f"the env renders {tuple(env_cfg['image_size'])} images but the policy expects "
-            f"{tuple(policy.config.image_size)}: set env.image_size."
-        )
-    env_cfg["image_size"] = tuple(policy.config.image_size)
-    video = cfg.get("video") or {}
+    env_cfg = {k: v for k, v in cfg["env"].items() if k not in ("_target_", "name", "seed", "observation")}
+    observation = env_observation(policy.observation, cfg["env"].get("observation"), checkpoint=cfg["checkpoint"])
+    if policy.config.reads_image:
+        if tuple(env_cfg.get("image_size", policy.config.image_size)) != tuple(policy.config.image_size):
+            raise ValueError(
+                f"the env renders {tuple(env_cfg['image_size'])} images but the policy expects "
+                f"{tuple(policy.config.image_size)}: set env.image_size."
+            )
+        env_cfg["image_size"] = tuple(policy.config.image_size)
+    if observation != "image":
+        env_cfg["observation"] = observation  # "image" is make_env's default
+    video = dict(cfg.get("video") or {})
+    if video.get("episodes", 0) and "image" not in observation_groups(observation):
+        log.info("no videos: the env renders no camera in observation mode %r", observation)
+        video["episodes"] = 0
+    serves = dict(config=policy.config, checkpoint=cfg["checkpoint"], observation=observation)
     makers = [
         functools.partial(_make_env, cfg["env"]["name"], seed=cfg["seed"] + i, env_cfg=env_cfg,
                           video={**video, "episodes": video.get("episodes", 0) if i == 0 else 0},
-                          video_dir=Path(cfg["out_dir"]) / "videos")
+                          video_dir=Path(cfg["out_dir"]) / "videos", serves=serves)
         for i in range(cfg["num_envs"])
     ]
     return strategy, makers
@@ -121,7 +137,8 @@ def evaluate(cfg) -> dict:
     cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
     policy = load_policy(cfg["checkpoint"]).eval().to(cfg["device"])
-    cfg = {**cfg, "policy_variant": policy.config.variant}
+    cfg = {**cfg, "policy_variant": policy.config.variant,
+           "observation": env_observation(policy.observation, cfg["env"].get("observation"), checkpoint=cfg["checkpoint"])}
     strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy
     stages = TASKS[cfg["env"]["name"]].stages  # in the suite's order
     n_envs = cfg["num_envs"]
@@ -210,6 +227,7 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "strategy_config": cfg["strategy"],  # what summarize reads (kind, s, s_max)
         "env": cfg["env"]["name"],
         "policy": cfg.get("policy_variant"),
+        "observation": cfg.get("observation"),  # the env's observation mode
         "checkpoint": str(cfg["checkpoint"]),
         "episodes": len(episodes),
         "rates": {k: {"value": r.value, "successes": r.successes, "trials": r.trials, "ci95": r.interval} for k, r in rates.items()},
