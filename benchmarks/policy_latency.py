@@ -1,6 +1,7 @@
 """Latency per chunk of the flow-matching policy on this CPU (or a GPU), all in one run.
 
     python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2] [--device cuda]
+    python benchmarks/policy_latency.py --policy pi0_state [--tracked-dim 9]   # a conf/policy/*.yaml
 
 (a) one sample (K = 1) and (b) the TDHD pair (K = 2, one batch, shared prefix cache) are timed
 interleaved: each repeat times one call of each, in alternating order, so that the machine's
@@ -8,7 +9,9 @@ load hits both alike; b/a is the median of the per-repeat ratios. Then (c) the n
 full K = 1 passes, prefix recomputed) and the prefix encoder's and the Euler loop's shares of
 (a). Prints b/a and b next to the targets (b/a <= 1.15; b <= 25 ms, one 30 Hz control period)
 and b/c next to its target (<= 0.65). Observations come from a real env reset at the policy's
-image size. ``--device cuda`` runs the policy on the GPU (the observation is copied there once;
+image size, reduced to the entries the policy reads; a policy with "state" in its observation
+mode gets a random tracked state of ``--tracked-dim`` dims beside them (the env's own tracker
+output where the env publishes one). ``--device cuda`` runs the policy on the GPU (the observation is copied there once;
 each timed call ends with ``torch.cuda.synchronize()`` so the time is the kernels', not their
 launch).
 """
@@ -23,6 +26,7 @@ import time
 
 import torch
 
+from tdhd_rl import keys
 from tdhd_rl.envs import make_env
 from tdhd_rl.envs.tasks import instructions
 from tdhd_rl.language import InstructionTokenizer
@@ -75,9 +79,23 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def policy_config(name: str) -> dict:
+    """The fields of ``conf/policy/<name>.yaml`` (its defaults list composed)."""
+    from hydra import compose, initialize_config_dir
+
+    conf = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "conf")
+    with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
+        return dict(compose(overrides=[f"+policy={name}"]).policy)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variant", choices=["pi0", "pi05"], default="pi05")
+    parser.add_argument("--variant", choices=["pi0", "pi05"], default=None,
+                        help="pi0 or pi05 (default: the --policy config's, else pi05)")
+    parser.add_argument("--policy", default=None,
+                        help="a conf/policy/<name>.yaml to time (e.g. pi0_state); default: PolicyConfig's defaults")
+    parser.add_argument("--tracked-dim", type=int, default=9,
+                        help="D of the tracked state where the config leaves it to the dataset (needle: 9)")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the config's)")
@@ -89,7 +107,11 @@ def main(argv=None) -> dict:
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     torch.set_num_threads(args.threads)
-    overrides = {"variant": args.variant}
+    overrides = policy_config(args.policy) if args.policy else {}
+    if args.variant or not args.policy:
+        overrides["variant"] = args.variant or "pi05"
+    if "state" in overrides.get("observation", "image") and overrides.get("tracked_dim") is None:
+        overrides["tracked_dim"] = args.tracked_dim
     if args.num_steps:
         overrides["num_steps"] = args.num_steps
     tokenizer = InstructionTokenizer(instructions())
@@ -99,8 +121,13 @@ def main(argv=None) -> dict:
     single.to(device), pair.to(device)
     cfg = single.config
     env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
-    obs = env.reset().to(device)
+    obs = env.reset()
     env.close()
+    obs = obs.select(*single.in_keys, strict=False)
+    if cfg.reads_state and keys.TRACKED not in obs.keys(True, True):
+        obs[keys.TRACKED] = torch.randn(cfg.tracked_dim, generator=torch.Generator().manual_seed(0)) * 0.02
+        obs[keys.TRACKED_VALID] = torch.ones(1, dtype=torch.bool)
+    obs = obs.to(device)
 
     with torch.inference_mode():
         a, b, ratio = interleaved_ms(lambda: single(obs.clone()), lambda: pair(obs.clone()), args.repeats, sync)
@@ -115,9 +142,12 @@ def main(argv=None) -> dict:
     print(f"machine: {cpu_name()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
     if device.type == "cuda":
         print(f"device: {device}, {torch.cuda.get_device_name(device)}")
-    print(f"model: {cfg.variant}, prefix encoder {n_enc / 1e6:.2f} M params, action expert {n_exp / 1e6:.2f} M params "
-          f"({n_enc / n_exp:.1f}x), {single.encoder.num_prefix_tokens} prefix tokens, H={cfg.horizon}, "
-          f"{cfg.num_steps} Euler steps, views {cfg.image_size[0]}x{cfg.image_size[1]}")
+    reads = f"views {cfg.image_size[0]}x{cfg.image_size[1]}" if cfg.reads_image else ""
+    if cfg.reads_state:
+        reads += f"{', ' if reads else ''}tracked state D={cfg.tracked_dim} ({cfg.tracked_tokens} tokens)"
+    print(f"model: {cfg.variant}, observation {cfg.observation}, prefix encoder {n_enc / 1e6:.2f} M params, action expert "
+          f"{n_exp / 1e6:.2f} M params ({n_enc / n_exp:.1f}x), {single.encoder.num_prefix_tokens} prefix tokens, H={cfg.horizon}, "
+          f"{cfg.num_steps} Euler steps, {reads}")
     print(f"(a) one sample, K=1                 {a:7.2f} ms   (interleaved with b)")
     print(f"    prefix encoder                  {prefix:7.2f} ms ({prefix / a:.0%} of a)")
     print(f"    Euler loop (expert x {cfg.num_steps})          {euler:7.2f} ms ({euler / a:.0%} of a)")
