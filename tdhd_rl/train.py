@@ -2,8 +2,8 @@
 
 Reads the train split of the HDF5 demonstrations, computes normalization statistics once (they
 go into the checkpoint; of the tracked object state too with ``policy.observation=state`` or
-``image+state``, whose ``tracked_dim`` comes from the data), trains with AdamW and an EMA of the weights, reports a validation loss
-on the test split, logs with torchrl's CSV logger, writes atomic checkpoints, and resumes the
+``image+state``, whose ``tracked_dim`` comes from the data), trains with AdamW and an EMA of the
+weights, reports a validation loss on the test split, logs with torchrl's CSV logger, writes atomic checkpoints, and resumes the
 same run (same data order, same noise) from its last checkpoint. ``device=cuda`` puts the
 policy, the loss and each batch on the GPU; the replay buffer is sampled and augmented on the
 CPU, and the noise is drawn there too (CPU generators), so the checkpoints hold CPU tensors and

@@ -143,9 +143,8 @@ class PrefixEncoder(TensorDictModuleBase):
         cfg = self.config = config
         self.tokenizer = tokenizer
         self.state_normalizer = state_normalizer
-        #: the entries a forward needs (the optional ("observation", "tracked_valid") is not one)
-        self.required_keys = cfg.observation_keys() + [keys.INSTRUCTION, keys.STATE]
-        self.in_keys = self.required_keys + ([keys.TRACKED_VALID] if cfg.reads_state else [])
+        # ("observation", "tracked_valid") is optional: absent, every report is fresh
+        self.in_keys = cfg.observation_keys() + [keys.INSTRUCTION, keys.STATE] + ([keys.TRACKED_VALID] if cfg.reads_state else [])
         self.out_keys = [keys.KV_CACHE, keys.PREFIX_MASK, keys.NORM_STATE]
         # created in the order of the image-only encoder, so that one built from a seed has the
         # weights it had before the observation modes existed
@@ -172,7 +171,7 @@ class PrefixEncoder(TensorDictModuleBase):
         )
         self.last_kv = PrefixKV(cfg.width, cfg.heads, cfg.head_dim)
         if cfg.reads_state:
-            self.tracked_normalizer = tracked_normalizer or Normalizer(cfg.tracked_dim, cfg.normalization)
+            self.tracked_normalizer = Normalizer(cfg.tracked_dim, cfg.normalization) if tracked_normalizer is None else tracked_normalizer
             if self.tracked_normalizer.mean.shape != (cfg.tracked_dim,):
                 raise ValueError(f"tracked_normalizer has {self.tracked_normalizer.mean.shape[0]} dims, tracked_dim is {cfg.tracked_dim}.")
             self.tracked_embed = TrackedStateTokens(cfg.tracked_dim, cfg.tracked_group, cfg.width)
