@@ -14,3 +14,6 @@ episodes: 1
 hold_steps: 0                # real inference time is spent in wall clock; no simulated holds
 threads: 2
 out_dir: ${hydra:runtime.output_dir}
+env:
+  observation: null          # null: the checkpoint's observation mode (image, state, image+state); one
+                             # that lacks a group the checkpoint reads is an error naming both

@@ -2,7 +2,8 @@
 
 The paper gives no values for ``theta_abs`` and ``r_thresh``; their scale depends on the policy,
 the noise scale ``eps`` and the action normalization. This app runs the policy with ``K = 2`` on
-observations of the held-out split of the demonstrations, measures the step-wise divergence of
+observations of the held-out split of the demonstrations (which must carry what the
+checkpoint's observation mode reads: the views, the tracked state), measures the step-wise divergence of
 every chunk, takes the ``quantile`` of each rule's statistic over steps ``1 <= i < s_max``
 (:func:`~tdhd_rl.transforms.calibrate_thresholds`) and writes a strategy YAML that
 ``python -m tdhd_rl.evaluate strategy=<name>`` uses (put it in ``conf/strategy/``). It prints
@@ -78,7 +79,8 @@ def calibrate(cfg) -> dict:
     files = episode_files(cfg["data_dir"], cfg["tasks"], cfg["split"])
     if not files:
         raise FileNotFoundError(f"no {cfg['split']} episodes of {list(cfg['tasks'])} under {cfg['data_dir']}.")
-    dataset = EpisodeDataset(files, policy.config.horizon)
+    # what the checkpoint's observation mode reads (an episode without it: an error naming it)
+    dataset = EpisodeDataset(files, policy.config.horizon, observation=policy.observation)
     generator = torch.Generator().manual_seed(cfg["seed"])
     divergences = []
     with tqdm(total=cfg["observations"], desc="measuring divergence", unit="obs") as bar:

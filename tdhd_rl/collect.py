@@ -20,6 +20,7 @@ from tqdm import tqdm
 from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import CollectConfig, checked
+from tdhd_rl.observation import check_env_serves, union_mode
 
 log = logging.getLogger(__name__)
 _ENVS: dict = {}  #: per worker process: (task, image size, observation, tracker) -> env
@@ -41,9 +42,7 @@ def collect_one(job: tuple) -> dict:
 
     cfg, task_index, task, index = job
     torch.set_num_threads(1)
-    # observation=image records the views and the tracked state (one collection serves every
-    # mode); state records the tracked state only and renders nothing
-    observation = "state" if cfg["observation"] == "state" else "image+state"
+    observation = _env_observation(cfg)
     tracker = dict(cfg["tracker"])
     cache = (task, tuple(cfg["image_size"]), observation, tuple(sorted(tracker.items())))
     env = _ENVS.get(cache)
@@ -53,6 +52,8 @@ def collect_one(job: tuple) -> dict:
     expert = make_expert(env)
     takeover = cfg["takeover"]
     chunk_policy = _takeover_policy(takeover) if takeover["checkpoint"] else None
+    if chunk_policy is not None:
+        check_env_serves(env, chunk_policy.module[0].config, checkpoint=takeover["checkpoint"], observation=observation)
     for attempt in range(int(cfg["max_attempts"])):
         seed = episode_seed(cfg, task_index, attempt, index)
         env.set_seed(seed)
@@ -84,6 +85,17 @@ def collect_one(job: tuple) -> dict:
             )
             return {"task": task, "index": index, "attempts": attempt + 1, "steps": rollout.shape[0], "ok": True}
     return {"task": task, "index": index, "attempts": int(cfg["max_attempts"]), "steps": 0, "ok": False}
+
+
+def _env_observation(cfg) -> str:
+    """``make_env``'s observation mode: ``image+state`` for ``observation=image`` (the views and
+    the tracked state: one collection serves every mode), ``state`` for ``observation=state``
+    (the tracked state only, nothing rendered), joined with what the takeover checkpoint reads
+    (``takeover.observation``, set by :func:`validate` from the checkpoint), so the learned
+    policy sees what it was trained on."""
+    recorded = "state" if cfg["observation"] == "state" else "image+state"
+    takeover = cfg["takeover"].get("observation")
+    return union_mode(recorded, *([takeover] if takeover else []))
 
 
 def _takeover_policy(takeover: dict):
@@ -124,6 +136,7 @@ def validate(cfg) -> dict:
     """The config checked (types and ranges: :class:`~tdhd_rl.config_schema.CollectConfig`; the
     suite's tasks and the takeover settings here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
+    from tdhd_rl.modules import checkpoint_config
 
     cfg = checked(CollectConfig, cfg)
     try:
@@ -142,6 +155,8 @@ def validate(cfg) -> dict:
             raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
         if perturb["rate"] > 0 or perturb["start_steps"] > 0:
             raise ValueError("takeover.checkpoint and perturb.* both set: choose one way of leaving the expert's path.")
+        # the env the workers build serves the groups the checkpoint reads (_env_observation)
+        takeover["observation"] = checkpoint_config(takeover["checkpoint"]).observation
         limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
         takeover["max_step"] = limits  # per task from here on
         for task in cfg["tasks"]:

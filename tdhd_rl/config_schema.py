@@ -87,9 +87,15 @@ class VideoConfig:
         _at_least("video.scale", self.scale, 1)
 
 
+def _env_observation_unset() -> dict:
+    # evaluate builds the env the checkpoint reads: env.observation null is the checkpoint's mode
+    return {"observation": None}
+
+
 @dataclass
 class EvaluateConfig:
-    env: Any = None  #: the env group (conf/env/*.yaml)
+    #: the env group (conf/env/*.yaml); ``observation`` null: the checkpoint's observation mode
+    env: Any = field(default_factory=_env_observation_unset)
     strategy: Any = None  #: the strategy group (conf/strategy/*.yaml)
     checkpoint: str = "runs/pi0_needle/policy.pt"
     episodes: int = 50
@@ -117,7 +123,9 @@ class EvaluateConfig:
 # -- deploy -----------------------------------------------------------------------------------
 @dataclass
 class DeployConfig:
-    env: Any = None  #: the hardware env (conf/env/hardware.yaml)
+    #: the hardware env (conf/env/hardware.yaml); ``env.observation`` (null: the checkpoint's
+    #: observation mode) is resolved against the checkpoint before the env is built
+    env: Any = field(default_factory=_env_observation_unset)
     strategy: Any = None
     checkpoint: str = "checkpoints/pi0_needle.pt"
     episodes: int = 1
@@ -194,9 +202,9 @@ class CollectConfig:
             raise ValueError(f"max_attempts must be an integer in [1, 10], got {self.max_attempts!r}.")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"image_size must be [height, width] in pixels, got {list(self.image_size)!r}.")
-        from tdhd_rl._validation import check_observation_mode
+        from tdhd_rl.observation import mode_parts
 
-        check_observation_mode(self.observation, where="collect.observation")
+        mode_parts(self.observation, name="collect.observation")
 
 
 # -- train ------------------------------------------------------------------------------------

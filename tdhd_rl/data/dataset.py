@@ -19,7 +19,7 @@ from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs.transforms import ActionChunkTransform
 
 from tdhd_rl import keys
-from tdhd_rl._validation import check_observation_mode
+from tdhd_rl.observation import mode_parts
 from tdhd_rl.data.hdf5 import episode_split, read_episode
 
 __all__ = ["EpisodeDataset", "episode_files"]
@@ -58,7 +58,7 @@ class EpisodeDataset:
 
     Keyword Args:
         observation: what a sample carries beside the proprioception
-            (:data:`tdhd_rl.keys.OBSERVATION_MODES`): ``"image"`` (default) the three camera
+            (:data:`tdhd_rl.observation.OBSERVATION_MODES`): ``"image"`` (default) the three camera
             views, ``"state"`` the tracked object state (``keys.TRACKED``, ``keys.TRACKED_VALID``)
             and no image (none is read from the files), ``"image+state"`` both. An episode
             without what the mode needs is an error naming it and the missing key; in
@@ -77,7 +77,7 @@ class EpisodeDataset:
     def __init__(self, files, horizon: int, *, observation: str = "image", storage: str | Path = "memory", stride: int = 1):
         if not files:
             raise ValueError("EpisodeDataset got no episode files.")
-        images, _ = check_observation_mode(observation, where="EpisodeDataset")
+        images, _ = mode_parts(observation, name="EpisodeDataset")
         self._build([(str(path), read_episode(path, images=images)) for path in files], horizon, storage, stride, observation)
 
     @classmethod
@@ -91,7 +91,7 @@ class EpisodeDataset:
         return self
 
     def _build(self, episodes, horizon, storage, stride, observation) -> None:
-        images, tracked = check_observation_mode(observation, where="EpisodeDataset")
+        images, tracked = mode_parts(observation, name="EpisodeDataset")
         for name, ep in episodes:
             present = set(ep.keys(True, True))
             if images:

@@ -12,7 +12,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
-from tdhd_rl._validation import check_observation_mode
+from tdhd_rl.observation import mode_parts
 from tdhd_rl.envs.experts import suite_expert_action
 from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.platform import ARMS
@@ -103,7 +103,7 @@ class SurgicalEnv(EnvBase):
     ):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)}.")
-        self._images, self._tracked = check_observation_mode(observation, where=f"SurgicalEnv(task={task!r}) observation")
+        self._images, self._tracked = mode_parts(observation, name=f"SurgicalEnv(task={task!r}) observation")
         self.observation = observation  #: the observation mode
         self.tracker = _dataclass(Tracker, tracker)  #: the tracker model's settings (state modes)
         if len(image_size) != 2 or min(image_size) < 8:

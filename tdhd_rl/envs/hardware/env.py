@@ -14,7 +14,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from tdhd_rl import keys
-from tdhd_rl._validation import check_observation_mode
+from tdhd_rl.observation import mode_parts
 from tdhd_rl.envs.geometry import tool_rotvec
 from tdhd_rl.envs.hardware.cameras import CameraSource, StaleFrameError
 from tdhd_rl.envs.hardware.driver import (
@@ -75,7 +75,7 @@ class HardwareConfig:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"HardwareConfig: unknown task {self.task!r}; choose one of {sorted(TASKS)}")
-        check_observation_mode(self.observation, where="HardwareConfig.observation")
+        mode_parts(self.observation, name="HardwareConfig.observation")
         if not self.control_hz > 0:
             raise ValueError(f"HardwareConfig: control_hz must be > 0, got {self.control_hz!r}")
         for name in ("max_state_age", "max_frame_age", "home_tolerance", "home_timeout"):
@@ -138,7 +138,7 @@ class HardwareDualArmEnv(EnvBase):
                  watchdog_thread: bool = True, device=None):
         self.hw = config if isinstance(config, HardwareConfig) else HardwareConfig(**dict(config or {}))
         limits = limits if isinstance(limits, SafetyLimits) else SafetyLimits(**dict(limits or {}))
-        self._images, self._tracked = check_observation_mode(self.hw.observation, where="HardwareConfig.observation")
+        self._images, self._tracked = mode_parts(self.hw.observation, name="HardwareConfig.observation")
         cameras = dict(cameras or {})
         if self._images:
             missing = [c for c in keys.CAMERAS if c not in cameras]

@@ -127,10 +127,10 @@ def make_hardware_env(
     if backend == "sim":
         hw.setdefault("pace", False)
     hw_config, safety = HardwareConfig(**hw), SafetyLimits(**dict(limits or {}))  # validated before any work
-    from tdhd_rl._validation import check_observation_mode
+    from tdhd_rl.observation import mode_parts
     from tdhd_rl.envs.tracking import Tracker
 
-    images, tracked = check_observation_mode(hw_config.observation, where="make_hardware_env observation")
+    images, tracked = mode_parts(hw_config.observation, name="make_hardware_env observation")
     try:
         tracker_config = Tracker(**dict(tracker or {}))
     except TypeError as err:

@@ -19,7 +19,7 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 
 from tdhd_rl import keys
-from tdhd_rl._validation import check_observation_mode
+from tdhd_rl.observation import mode_parts
 from tdhd_rl.envs.platform import ARMS, JAW_LIMIT, SceneConfig
 
 __all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "task_specs"]
@@ -59,13 +59,13 @@ def task_specs(cfg: SceneConfig, stages: tuple[str, ...], instructions: list[str
     simulated env and the hardware env (:class:`~tdhd_rl.envs.hardware.HardwareDualArmEnv`),
     so a policy trained in simulation runs on the robot unchanged.
 
-    ``observation`` (:data:`tdhd_rl.keys.OBSERVATION_MODES`): ``image`` has the camera views,
+    ``observation`` (:data:`tdhd_rl.observation.OBSERVATION_MODES`): ``image`` has the camera views,
     ``state`` the tracked object state (``tracked_dim`` floats, the suite's
     ``tracked_layout``, and its validity flag) in their place, ``image+state`` both.
 
     The instruction goes out as text only: a policy tokenizes it with its own (checkpoint's)
     vocabulary, so no env publishes word ids another vocabulary would misread."""
-    images, tracked = check_observation_mode(observation, where="task_specs")
+    images, tracked = mode_parts(observation, name="task_specs")
     if tracked and not tracked_dim >= 1:
         raise ValueError(f"task_specs: observation={observation!r} needs the suite's tracked_dim >= 1, got {tracked_dim!r}.")
     h, w = cfg.image_size
