@@ -13,7 +13,8 @@ each mode's ratio to the first.
 
 ``--baseline REV`` measures only the no-render rate, of this checkout and of the commit ``REV``
 (a ``git worktree``, see ``benchmarks/revisions.py``), alternating one subprocess of each per
-round, and prints both medians and their ratio: the speed-up measured in one run.
+round, and prints both medians and their ratio, of wall-clock and of process CPU time (which
+other processes' load on a shared machine does not inflate): the speed-up measured in one run.
 
 Everything runs in this one process, torch pinned to one thread. The env is driven by the
 scripted expert (``make_env(task, privileged=True)``); only ``env.step`` calls are timed (the
@@ -61,6 +62,8 @@ def drive(env, expert, n_steps: int, render: bool, timers: dict | None = None) -
 
     With ``render=False`` the ``"render_observation"`` flag is set False before every step.
     Episode-ending steps (which render anyway) are timed apart; resets are timed apart.
+    ``cpu_steps``: the process CPU time of the same step calls (what a loaded machine's waiting
+    does not inflate).
     """
     from torchrl.envs.utils import step_mdp
 
@@ -70,16 +73,18 @@ def drive(env, expert, n_steps: int, render: bool, timers: dict | None = None) -
     t0 = time.perf_counter()
     td = env.reset()
     t_reset.append(time.perf_counter() - t0)
-    t_steps, t_end = [], []
+    t_steps, t_end, cpu_steps = [], [], []
     renders0 = env.render_count
     for _ in range(n_steps):
         td = expert(td)
         td.set(keys.RENDER, torch.tensor(bool(render)))
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         out = env.step(td)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         done = bool(out.get(("next", keys.DONE)))
         (t_end if done else t_steps).append(dt)
+        if not done:
+            cpu_steps.append(dc)
         td = step_mdp(out)
         if done:
             t0 = time.perf_counter()
@@ -87,6 +92,7 @@ def drive(env, expert, n_steps: int, render: bool, timers: dict | None = None) -
             t_reset.append(time.perf_counter() - t0)
     return {
         "steps": t_steps,
+        "cpu_steps": cpu_steps,
         "end_steps": t_end,
         "resets": t_reset,
         "renders": env.render_count - renders0,
@@ -207,7 +213,7 @@ def rate_only(args) -> dict:
     expert = make_expert(env)
     res = drive(env, expert, args.steps, render=False)
     env.close()
-    out = {"steps_s": rate(res["steps"]), "steps": len(res["steps"])}
+    out = {"steps_s": rate(res["steps"]), "cpu_steps_s": rate(res["cpu_steps"]), "steps": len(res["steps"])}
     print(json.dumps(out))
     return out
 
@@ -295,16 +301,26 @@ def compare(args) -> dict:
     from revisions import run_json
 
     rates = {k: [] for k in trees}
+    cpu = {k: [] for k in trees}
     for r in range(args.rounds):
         for name, tree in (trees.items() if r % 2 == 0 else reversed(list(trees.items()))):
-            rates[name].append(run_json(tree, cmd)["steps_s"])
-        print(f"  round {r + 1}: " + "  ".join(f"{k} {v[-1]:.1f}" for k, v in rates.items()), flush=True)
+            res = run_json(tree, cmd)
+            rates[name].append(res["steps_s"])
+            cpu[name].append(res["cpu_steps_s"])
+        print(f"  round {r + 1}: " + "  ".join(f"{k} {rates[k][-1]:.1f} (CPU time: {cpu[k][-1]:.1f})" for k in trees), flush=True)
     med = {k: statistics.median(v) for k, v in rates.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
     ratios = [a / b for a, b in zip(rates["now"], rates[args.baseline])]
-    print(f"median steps/s: now {med['now']:.1f}, {args.baseline} {med[args.baseline]:.1f}; "
+    cpu_ratios = [a / b for a, b in zip(cpu["now"], cpu[args.baseline])]
+    print(f"median steps/s (wall clock): now {med['now']:.1f}, {args.baseline} {med[args.baseline]:.1f}; "
           f"now / {args.baseline} = {med['now'] / med[args.baseline]:.2f}x (median of per-round ratios "
           f"{statistics.median(ratios):.2f}x)")
-    return {"now": med["now"], "baseline": med[args.baseline], "ratio": statistics.median(ratios)}
+    print(f"median steps/s of CPU time: now {med_cpu['now']:.1f}, {args.baseline} {med_cpu[args.baseline]:.1f}; "
+          f"now / {args.baseline} = {med_cpu['now'] / med_cpu[args.baseline]:.2f}x (median of per-round ratios "
+          f"{statistics.median(cpu_ratios):.2f}x); on a machine with more runnable processes than cores the "
+          f"CPU-time ratio is the one the others' load does not distort")
+    return {"now": med["now"], "baseline": med[args.baseline], "ratio": statistics.median(ratios),
+            "cpu_ratio": statistics.median(cpu_ratios)}
 
 
 def _head() -> str:
