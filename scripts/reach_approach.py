@@ -27,7 +27,8 @@ from tdhd_rl.transforms import FixedHorizon, gated_policy
 def episode(policy, actor, seed: int, s: int) -> dict:
     """One reach episode, executing the first ``s`` steps of each chunk of ``actor``
     (:func:`gated_policy`: the chunk in the env's units, TCP positions absolute)."""
-    env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size))
+    env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size),
+                   observation=policy.observation)
     td = env.reset()
     best, steps, reached = None, 0, False
     max_steps = TASKS["needle_reach"].max_steps

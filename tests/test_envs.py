@@ -191,13 +191,17 @@ def test_render_only_where_asked():
     env.close()
 
 
+def hold_chunk(td, horizon: int) -> torch.Tensor:
+    """A ``[horizon, 14]`` chunk that holds both TCPs where ``td`` measures them, jaws half open."""
+    base = td[keys.TCP_POSE]
+    return torch.cat([base[:6], torch.tensor([0.5]), base[6:], torch.tensor([0.5])]).repeat(horizon, 1)
+
+
 def test_chunk_executor_renders_once_per_chunk():
     env = TransformedEnv(make_env("needle_reach", seed=0), ChunkExecutor(horizon=10))
     td = env.reset()
     count = env.base_env.render_count
-    base = td[keys.TCP_POSE]
-    chunk = torch.cat([base[:6], torch.tensor([0.5]), base[6:], torch.tensor([0.5])]).repeat(10, 1)
-    td[keys.CHUNK], td[keys.EXEC_LEN] = chunk, torch.tensor(7)
+    td[keys.CHUNK], td[keys.EXEC_LEN] = hold_chunk(td, 10), torch.tensor(7)
     out = env.step(td)
     assert out["next", keys.EXEC_STEPS].item() == 7
     assert env.base_env.render_count == count + 1

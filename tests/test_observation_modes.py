@@ -33,6 +33,7 @@ from tdhd_rl.envs.hardware import (
 from tdhd_rl.envs.needle_scene import NeedleScene
 from tdhd_rl.envs.tracking import TrackerModel
 from tdhd_rl.transforms import ChunkExecutor
+from tests.test_envs import hold_chunk
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 IMAGE_KEYS = {keys.IMAGE, keys.DEPTH}
@@ -218,9 +219,7 @@ def test_tracker_refreshes_only_at_render_steps():
     env = TransformedEnv(make_env("needle_reach", observation="state", seed=0), ChunkExecutor(horizon=10))
     td = env.reset()
     before = env.base_env.tracker_refreshes
-    base = td[keys.TCP_POSE]
-    chunk = torch.cat([base[:6], torch.tensor([0.5]), base[6:], torch.tensor([0.5])]).repeat(10, 1)
-    td[keys.CHUNK], td[keys.EXEC_LEN] = chunk, torch.tensor(7)
+    td[keys.CHUNK], td[keys.EXEC_LEN] = hold_chunk(td, 10), torch.tensor(7)
     out = env.step(td)
     assert out["next", keys.EXEC_STEPS].item() == 7 and env.base_env.tracker_refreshes == before + 1
     env.close()

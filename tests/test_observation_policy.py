@@ -20,7 +20,7 @@ from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_
 from tdhd_rl.observation import env_observation, union_mode
 from tdhd_rl.testing import tiny_policy_config
 from tdhd_rl.transforms import TDHDTransform
-from tests.test_policy import INSTRUCTION, TOKENIZER
+from tests.test_policy import INSTRUCTION, TOKENIZER, fit
 
 D = 9  #: the needle suite's tracked state: midpoint and two tips
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
@@ -191,16 +191,7 @@ def test_state_policy_learns_from_the_tracked_state(variant):
     data[keys.CHUNK] = actions
     policy = make_policy(config("state", variant=variant), action_stats=compute_stats(actions),
                          tracked_stats=compute_stats(data[keys.TRACKED]), tokenizer=TOKENIZER, seed=0)
-    loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
-    opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    losses = []
-    for _ in range(300):
-        loss = loss_fn(data)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    start, end = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+    start, end = fit(policy, data, 300)
     assert end < start / 10, (start, end)
 
 

@@ -144,6 +144,21 @@ def test_hold_padding_trains_the_held_last_action():
         FlowMatchingLoss(policy, padding="clip")
 
 
+def fit(policy, data, steps: int, lr: float = 2e-3) -> tuple[float, float]:
+    """Adam on the flow-matching loss of ``data`` for ``steps`` steps: the mean loss of the
+    first 10 steps and of the last 20."""
+    loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    losses = []
+    for _ in range(steps):
+        loss = loss_fn(data)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+
+
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 def test_overfits_a_tiny_dataset(variant):
     # 64 samples whose action chunks are a fixed function of the state: the flow-matching loss
@@ -156,16 +171,7 @@ def test_overfits_a_tiny_dataset(variant):
     data[keys.CHUNK] = actions
     stats = compute_stats(actions)
     policy = make_policy({**TINY, "variant": variant}, action_stats=stats, state_stats=compute_stats(data[keys.STATE]), tokenizer=TOKENIZER, seed=0)
-    loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
-    opt = torch.optim.Adam(policy.parameters(), lr=2e-3)
-    losses = []
-    for _ in range(STEPS):
-        loss = loss_fn(data)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    start, end = sum(losses[:10]) / 10, sum(losses[-20:]) / 20
+    start, end = fit(policy, data, STEPS)
     print(f"{variant}: loss {start:.3f} -> {end:.4f} ({start / end:.0f}x)")
     assert end < start / 10, (start, end)
 
