@@ -12,7 +12,13 @@ commit; ``python -m tdhd_rl.testing.golden check tests/golden/expert_rollouts.np
 Bit-identity holds across x86 CPUs only where the same code runs: numpy picks SIMD kernels by
 the CPU at run time (AVX-512 kernels round some float64 operations differently from AVX2 ones,
 by ~1e-13 m here), so this module's command line always runs with numpy's dispatch held at the
-x86-64-v2 baseline (``NPY_DISABLE_CPU_FEATURES``), which every x86-64 machine in use has.
+x86-64-v2 baseline (``NPY_DISABLE_CPU_FEATURES``), which every x86-64 machine in use has. That
+is not enough: a recording made on a 2-core Intel Xeon (AVX-512) and checked on a 2-core AMD
+EPYC (AVX2) with the same code differs from the first steps on (measured with the recording of
+commit 11e4af1; torch's kernel choice is not the cause: ``ATEN_CPU_CAPABILITY=default`` gives
+the same rollout). So a recording stores the CPU it was made on (:func:`machine`) and ``check``
+on another CPU compares nothing and exits with :data:`NOT_COMPARABLE` (the test skips, saying
+so); to guard a change on such a machine, record at the base commit first, then check.
 """
 from __future__ import annotations
 
@@ -28,10 +34,31 @@ from tensordict.nn import TensorDictModuleBase
 
 from tdhd_rl import keys
 
-__all__ = ["CASES", "NUMPY_DISPATCH", "compare", "expert_trajectory", "record"]
+__all__ = ["CASES", "NOT_COMPARABLE", "NUMPY_DISPATCH", "compare", "expert_trajectory", "machine", "record"]
 
 #: numpy's run-time SIMD dispatch held at the x86-64-v2 baseline (see the module docstring)
 NUMPY_DISPATCH = {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4"}
+
+#: ``check``'s exit status when the recording was made on another CPU (nothing compared)
+NOT_COMPARABLE = 3
+_MACHINE_KEY = "machine"  #: the recording's entry naming its CPU (case entries are "<case>/<array>")
+
+
+def machine() -> str:
+    """The CPU this process runs on, as recordings name it: vendor, family, model, model name
+    and whether it has AVX-512 (``/proc/cpuinfo``; ``platform`` where there is none)."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}".strip()
+    info = {k.strip(): v.strip() for k, v in info.items()}
+    avx512 = "avx512" if "avx512f" in info.get("flags", "").split() else "no avx512"
+    return (f"{info.get('vendor_id', '?')} family {info.get('cpu family', '?')} model {info.get('model', '?')} "
+            f"{info.get('model name', '?')} ({avx512})")
+
 
 #: (name, task, disturbances, seed): every task without disturbances, the suites also with the
 #: evaluation disturbances (conf/disturbances/eval.yaml), which exercise slip, shift, noise,
@@ -103,7 +130,7 @@ def record(cases=CASES) -> dict[str, np.ndarray]:
     """Every case's trajectory, flattened to ``<case>/<array>`` names (an ``np.savez`` dict)."""
     from tqdm import tqdm
 
-    out = {}
+    out = {_MACHINE_KEY: np.array(machine())}
     for name, task, disturbances, seed in tqdm(cases, desc="expert rollouts"):
         for k, v in expert_trajectory(task, disturbances, seed).items():
             out[f"{name}/{k}"] = v
@@ -154,6 +181,12 @@ def main(argv=None) -> int:
         print(f"recorded {len(cases)} case(s) in {args.path}")
         return 0
     golden = np.load(args.path)
+    recorded_on, here = (str(golden[_MACHINE_KEY]) if _MACHINE_KEY in golden.files else None), machine()
+    if recorded_on is not None and recorded_on != here:
+        print(f"{args.path} was recorded on {recorded_on!r}; this machine is {here!r}: rollouts are bit-identical only "
+              f"on the CPU they were recorded on, so nothing was compared. To check a change here, record at its base "
+              f"commit first (python -m tdhd_rl.testing.golden record {args.path}).")
+        return NOT_COMPARABLE
     problems = []
     for name, task, disturbances, seed in cases:
         recorded = {k.split("/", 1)[1]: golden[k] for k in golden.files if k.startswith(f"{name}/")}
