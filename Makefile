@@ -7,6 +7,8 @@
 # make reproduce  : collection -> training -> calibration -> evaluation sweep, from nothing, for
 #                   both suites (runs/reproduce/needle, runs/reproduce/tissue)
 # make demo-mock  : the TDHD gate on the mock dual-arm env (seconds)
+# make train-needle-state / train-tissue-state : the recorded commands of the tracked-state
+#                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -25,8 +27,9 @@ TISSUE_RUN ?= runs/pi0_tissue
 TISSUE_CKPT ?= checkpoints/pi0_tissue.pt
 TISSUE_STRATEGY ?= tdhd_pi0_tissue
 REPRO ?= runs/reproduce
+STATE_EPISODES ?= 200
 
-.PHONY: install test test-slow demo demo-tissue demo-mock train-demo train-tissue reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -71,6 +74,22 @@ train-tissue: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_RUN)/policy.pt data_dir=$(TISSUE_DATA) \
 		out=conf/strategy/$(TISSUE_STRATEGY).yaml report_dir=docs/calibration
 	mkdir -p $(dir $(TISSUE_CKPT)) && cp $(TISSUE_RUN)/policy.pt $(TISSUE_CKPT)
+
+# the tracked-state policies (docs/results.md, "Tracked-state policies"): state-only collections
+# (nothing rendered), 200 episodes per subtask, data seed 0, training seed 0
+train-needle-state: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect observation=state out_dir=data/needle_state episodes_per_task=$(STATE_EPISODES) seed=0
+	$(BIN)/python -m tdhd_rl.train policy=pi0_state data_dir=data/needle_state out_dir=runs/pi0_state_needle seed=0 steps=12000
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/pi0_state_needle/policy.pt data_dir=data/needle_state \
+		out=conf/strategy/tdhd_needle_state.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp runs/pi0_state_needle/policy.pt checkpoints/needle_state.pt
+
+train-tissue-state: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect suite=tissue observation=state out_dir=data/tissue_state episodes_per_task=$(STATE_EPISODES) seed=0
+	$(BIN)/python -m tdhd_rl.train suite=tissue policy=pi0_state data_dir=data/tissue_state out_dir=runs/pi0_state_tissue seed=0 steps=10000
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/pi0_state_tissue/policy.pt data_dir=data/tissue_state \
+		out=conf/strategy/tdhd_tissue_state.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp runs/pi0_state_tissue/policy.pt checkpoints/tissue_state.pt
 
 reproduce: reproduce-needle reproduce-tissue
 
