@@ -1,8 +1,8 @@
 """Evaluate a checkpoint with a horizon strategy: ``python -m tdhd_rl.evaluate``.
 
 Rollouts run through ``torchrl.collectors.Collector`` over a batch of suite envs with the
-execution stack (:func:`~tdhd_rl.transforms.execution_stack`: executor, unnormalizer, strategy)
-in the env. The config is checked against :class:`~tdhd_rl.config_schema.EvaluateConfig`. Every finished episode's stage successes
+execution stack in the env (:func:`~tdhd_rl.transforms.batched_execution_env`: an executor inside
+each env, the unnormalizer and the strategy over the batch). The config is checked against :class:`~tdhd_rl.config_schema.EvaluateConfig`. Every finished episode's stage successes
 (hierarchical), steps and chunks are recorded; the paper's rates with Wilson 95% intervals, the
 mean executed length per stage, and the per-chunk record are written to ``out_dir``.
 
@@ -26,7 +26,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from tdhd_rl import keys
@@ -36,7 +36,7 @@ from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.metrics import hierarchical_rates
 from tdhd_rl.modules import load_policy
 from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
-from tdhd_rl.transforms import MultiViewVideo, RealTimeChunking, execution_stack
+from tdhd_rl.transforms import MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
 
 log = logging.getLogger(__name__)
 ENV_DEVICE = torch.device("cpu")  #: where the envs, the execution stack and the collected batches are
@@ -136,8 +136,8 @@ def make_collector(cfg: dict, policy, strategy, makers):
         return MultiSyncCollector(workers, policy, frames_per_batch=frames, total_frames=-1, cat_results="stack",
                                   num_sub_threads=threads, auto_register_policy_transforms=False,
                                   policy_device=devices["policy_device"])
-    base = (ParallelEnv if cfg["parallel"] else SerialEnv)(n_envs, makers)
-    env = TransformedEnv(base, execution_stack(policy, strategy, **stack_options(cfg)))
+    # the executor inside each env: the batched env's machinery runs once per chunk, not per control step
+    env = batched_execution_env(makers, policy, strategy, parallel=cfg["parallel"], **stack_options(cfg))
     return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False, **devices)
 
 

@@ -3,10 +3,12 @@
 - :func:`execution_stack`: the transforms that go into the env,
   ``Compose(ChunkExecutor, policy.unnormalizer(), strategy)``; the policy then runs as the
   collector's (or ``env.rollout``'s) policy and the env executes what the strategy picked.
+- :func:`batched_execution_env`: the same over a batch of envs, with the executor inside each env
+  (the batched env's per-step machinery then runs once per chunk): what evaluation uses.
 - :func:`gated_policy`: ``TensorDictSequential(policy, strategy, policy.unnormalizer())``, one
   module from observation to an executable chunk, for code that steps an env itself.
 
-Both configure the policy for the strategy (:func:`configure_policy`): the number of samples it
+All configure the policy for the strategy (:func:`configure_policy`): the number of samples it
 draws (``policy.set_num_samples(strategy.num_samples)``) and the optional outputs the strategy
 reads beside them (``policy.set_extra_outputs(strategy.policy_outputs)``, e.g. the sampler's
 clean estimates for :class:`~tdhd_rl.transforms.DenoisingSpreadGate`). A policy here is
@@ -17,15 +19,17 @@ are), and ``set_extra_outputs(keys)`` where a strategy reads more than the sampl
 """
 from __future__ import annotations
 
+import functools
+
 from tensordict.nn import TensorDictSequential
-from torchrl.envs import Compose
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl.transforms.chunk_executor import ChunkExecutor
 from tdhd_rl.transforms.rtc import RealTimeChunking
 from tdhd_rl.transforms.strategy import HorizonStrategy
 
-__all__ = ["configure_policy", "execution_stack", "gated_policy"]
+__all__ = ["batched_execution_env", "configure_policy", "execution_stack", "gated_policy"]
 
 
 def _check(strategy) -> None:
@@ -74,6 +78,35 @@ def _unnormalizers(policy, strategy: HorizonStrategy) -> tuple[list, list]:
     return [], [unnormalize]
 
 
+def _stack_parts(policy, strategy: HorizonStrategy, *, hold_steps: int, latency: str,
+                 rtc: RealTimeChunking | None, trace: bool) -> tuple[dict, list]:
+    """The executor's arguments and the transforms above it (unnormalizers, strategy, RTC), with
+    the policy configured for them."""
+    if rtc is not None and not isinstance(rtc, RealTimeChunking):
+        raise TypeError(f"rtc must be a RealTimeChunking transform or None, got {type(rtc).__name__}.")
+    if rtc is not None and latency != "concurrent":
+        raise ValueError(
+            f"real-time chunking inpaints the next chunk against the actions the arm keeps executing meanwhile: it "
+            f"needs latency='concurrent', got latency={latency!r}."
+        )
+    executor = dict(horizon=policy.horizon, hold_steps=hold_steps, latency=latency, trace=trace)
+    ChunkExecutor(**executor)  # its arguments are checked before anything else changes
+    configure_policy(policy, strategy)
+    set_guidance = getattr(policy, "set_inpainting_guidance", None)
+    if rtc is not None:
+        if set_guidance is None:
+            raise TypeError(f"real-time chunking needs a policy with set_inpainting_guidance(beta); "
+                            f"{type(policy).__name__} has none.")
+        set_guidance(rtc.max_guidance_weight)
+        rtc.unnormalizer = policy.unnormalizer()
+    elif set_guidance is not None:
+        set_guidance(None)
+    before, after = _unnormalizers(policy, strategy)
+    # Compose's inverse runs last to first: (unnormalize the samples,) strategy, (unnormalize the chunk,) executor;
+    # observations run first to last: the executor reports what runs next, RTC turns it into the guidance
+    return executor, [*after, strategy, *before, *([rtc] if rtc is not None else [])]
+
+
 def execution_stack(policy, strategy: HorizonStrategy, *, hold_steps: int = 0, latency: str = "hold",
                     rtc: RealTimeChunking | None = None, trace: bool = False) -> Compose:
     """``Compose(ChunkExecutor(horizon=policy.horizon, hold_steps=...), policy.unnormalizer(), strategy)``.
@@ -104,28 +137,58 @@ def execution_stack(policy, strategy: HorizonStrategy, *, hold_steps: int = 0, l
         >>> rollout["next", "exec", "exec_len"].shape
         torch.Size([2, 3])
     """
-    if rtc is not None and not isinstance(rtc, RealTimeChunking):
-        raise TypeError(f"rtc must be a RealTimeChunking transform or None, got {type(rtc).__name__}.")
-    if rtc is not None and latency != "concurrent":
-        raise ValueError(
-            f"real-time chunking inpaints the next chunk against the actions the arm keeps executing meanwhile: it "
-            f"needs latency='concurrent', got latency={latency!r}."
-        )
-    executor = ChunkExecutor(horizon=policy.horizon, hold_steps=hold_steps, latency=latency, trace=trace)
-    configure_policy(policy, strategy)
-    set_guidance = getattr(policy, "set_inpainting_guidance", None)
-    if rtc is not None:
-        if set_guidance is None:
-            raise TypeError(f"real-time chunking needs a policy with set_inpainting_guidance(beta); "
-                            f"{type(policy).__name__} has none.")
-        set_guidance(rtc.max_guidance_weight)
-        rtc.unnormalizer = policy.unnormalizer()
-    elif set_guidance is not None:
-        set_guidance(None)
-    before, after = _unnormalizers(policy, strategy)
-    # Compose's inverse runs last to first: (unnormalize the samples,) strategy, (unnormalize the chunk,) executor;
-    # observations run first to last: the executor reports what runs next, RTC turns it into the guidance
-    return Compose(executor, *after, strategy, *before, *([rtc] if rtc is not None else []))
+    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace)
+    return Compose(ChunkExecutor(**executor), *above)
+
+
+def batched_execution_env(makers, policy, strategy: HorizonStrategy, *, parallel: bool = False, hold_steps: int = 0,
+                          latency: str = "hold", rtc: RealTimeChunking | None = None,
+                          trace: bool = False) -> TransformedEnv:
+    """The execution stack over a batch of envs, with the executor inside each env:
+    ``TransformedEnv(SerialEnv(n, [TransformedEnv(make(), ChunkExecutor) ...]), Compose(unnormalizer,
+    strategy, ...))``.
+
+    The same rollouts as ``TransformedEnv(SerialEnv(n, makers), execution_stack(...))`` (one
+    outer step executes each env's chunk; the strategy, the unnormalizer and real-time chunking
+    run on the whole batch), but the batched env's own machinery (splitting the tensordict per
+    env, its shared buffers, ``step_mdp``) runs once per chunk instead of once per control step,
+    and with ``parallel=True`` (:class:`~torchrl.envs.ParallelEnv`) each worker process executes
+    its whole chunk without a round trip per control step. Each env gets its own executor (its
+    latency state is per env anyway).
+
+    Args:
+        makers (list of callables): one per env, each returning an (unbatched) env.
+        policy, strategy: as for :func:`execution_stack`.
+
+    Keyword Args:
+        parallel (bool): :class:`~torchrl.envs.ParallelEnv` (one process per env) instead of
+            :class:`~torchrl.envs.SerialEnv`. Defaults to False.
+        hold_steps, latency, rtc, trace: as for :func:`execution_stack`.
+
+    Example:
+        >>> import functools
+        >>> from tdhd_rl.testing import MockDualArmEnv, StandInChunkPolicy
+        >>> from tdhd_rl.transforms import TDHDTransform
+        >>> policy = StandInChunkPolicy(horizon=50, seed=0)
+        >>> makers = [functools.partial(MockDualArmEnv, seed=i) for i in range(2)]
+        >>> env = batched_execution_env(makers, policy, TDHDTransform())
+        >>> env.rollout(3, policy, break_when_any_done=False)["next", "exec", "exec_len"].shape
+        torch.Size([2, 3])
+    """
+    makers = list(makers)
+    if not makers:
+        raise ValueError("batched_execution_env needs at least one env maker, got none.")
+    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace)
+    workers = [functools.partial(_executing_env, make, executor) for make in makers]
+    base = (ParallelEnv if parallel else SerialEnv)(len(workers), workers)
+    return TransformedEnv(base, Compose(*above))
+
+
+def _executing_env(make, executor: dict):
+    """One env of :func:`batched_execution_env`: ``make()`` under its own :class:`ChunkExecutor`
+    (module level, so that :class:`~torchrl.envs.ParallelEnv` can send it to a worker)."""
+    # a maker that returns a TransformedEnv (the video recorder) gets the executor appended to its transforms
+    return TransformedEnv(make(), ChunkExecutor(**executor), auto_unwrap=True)
 
 
 def gated_policy(policy, strategy: HorizonStrategy) -> TensorDictSequential:
