@@ -217,8 +217,8 @@ class SurgicalEnv(EnvBase):
         state = np.concatenate([joint, tcp, instrument])
         parts = _float32_views([state, joint, tcp, instrument])
         stage = min(self._stage, len(self.stages) - 1)
-        flags = torch.tensor([bool(v) for v in success.values()] + [bool(safety.get(f, False)) for f in SAFETY_FLAGS])
-        flags = flags.split(1)
+        values = np.array([bool(v) for v in success.values()] + [bool(safety.get(f, False)) for f in SAFETY_FLAGS])
+        flags = [torch.from_numpy(values[i:i + 1]) for i in range(len(values))]  # [1] each, one buffer
         obs = {}
         if self._images:
             obs["image"] = {cam: self._frames[cam] for cam in keys.CAMERAS}
@@ -397,8 +397,12 @@ def _float32_views(arrays: list) -> list[torch.Tensor]:
     """``arrays`` as float32 tensors of their shapes, converted in one go: disjoint views of one
     buffer (the same values as converting each)."""
     arrays = [np.asarray(a) for a in arrays]
-    flat = torch.from_numpy(np.concatenate([a.reshape(-1) for a in arrays]).astype(np.float32))
-    return [t.view(a.shape) for t, a in zip(flat.split([a.size for a in arrays]), arrays)]
+    flat = np.concatenate([a.reshape(-1) for a in arrays]).astype(np.float32)
+    out, start = [], 0
+    for a in arrays:  # numpy slicing + from_numpy: a few times cheaper than torch's split and view
+        out.append(torch.from_numpy(flat[start:start + a.size].reshape(a.shape)))
+        start += a.size
+    return out
 
 
 def _dataclass(cls, value):
