@@ -125,3 +125,40 @@ def test_rollout_trace_follows_the_arm_relative_to_the_point(tmp_path, capsys):
     assert 0 < ep["trace"][0]["tcp_mm"][2] < 10 and all(abs(v) < 3 for v in ep["trace"][0]["tcp_mm"][:2])
     with pytest.raises(KeyError, match="--point 'nowhere' is not a privileged entry of needle_pick"):
         script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--point", "nowhere"])
+
+
+def test_stage_routed_eval_sends_each_stage_to_its_checkpoint(tmp_path, capsys):
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
+    from tdhd_rl.modules import make_policy, save_policy
+
+    script = load_script("stage_routed_eval")
+    cfg = {"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1, "heads": 2, "head_dim": 8,
+           "observation": "state", "tracked_dim": 9}
+    tok = InstructionTokenizer(instructions())
+    a = save_policy(make_policy(cfg, tokenizer=tok, seed=0), tmp_path / "a.pt")
+    b = save_policy(make_policy(cfg, tokenizer=tok, seed=1), tmp_path / "b.pt")
+    metrics = script.main(["--checkpoint", str(a), "--route", f"pick={b}", "--env", "needle_pick", "--episodes", "2",
+                           "--s", "4", "--out", str(tmp_path / "routed")])
+    assert metrics["episodes"] == 2 and (tmp_path / "routed" / "episodes.csv").exists()
+    assert "routed pick=" in capsys.readouterr().out
+    # the router calls the pick's policy for pick observations only
+    import torch
+    from tdhd_rl import keys
+    from tdhd_rl.envs import make_env
+    from tdhd_rl.modules import load_policy
+    pa, pb = load_policy(a), load_policy(b)
+    router = script.StageRoutedPolicy({make_env("needle_pick", observation="state").instructions[0]: pb}, pa)
+    env = make_env("needle_pick", observation="state", seed=0)
+    td = env.reset().unsqueeze(0)
+    for p in (pa, pb):
+        p.sampler.generator.manual_seed(5)
+    out = router(td.clone())[keys.SAMPLES]
+    assert out.shape == (1, pa.num_samples, 8, 14) and bool(torch.isfinite(out).all())
+    for p, same in ((pb, True), (pa, False)):  # the pick observation went to b, in the env's units
+        p.sampler.generator.manual_seed(5)
+        res = p(td.clone())
+        own = p.unnormalizer().to_env_space(res[keys.SAMPLES][:, 0], res)
+        assert torch.equal(out[:, 0], own) is same
+    with pytest.raises(SystemExit, match="expected STAGE=CKPT"):
+        script.main(["--checkpoint", str(a), "--route", "lift=x", "--env", "needle", "--out", str(tmp_path / "x")])
