@@ -187,8 +187,18 @@ def evaluate(cfg) -> dict:
             if len(episodes) >= cfg["episodes"]:
                 break
     bar.close()
-    collector.shutdown()
+    shutdown(collector)
     return report(cfg, strategy, stages, episodes, chunks)
+
+
+def shutdown(collector) -> None:
+    """``collector.shutdown()``, then its weight sync schemes'. torchrl 0.15's
+    ``MultiSyncCollector`` leaves those to their ``__del__``, which at interpreter exit blocks
+    starting a queue's feeder thread: the app had written everything and never exited
+    (``tests/test_evaluate.py::test_multi_sync_app_exits``)."""
+    collector.shutdown()
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        scheme.shutdown()
 
 
 def plot(out: Path, stages, chunks: list[dict], strategy) -> None:

@@ -296,6 +296,27 @@ def test_multi_sync_collector_gives_the_same_bookkeeping(tiny_checkpoint, tmp_pa
     assert list(metrics["videos"]) == ["videos/env0_episode0.gif"]  # written by the worker process
 
 
+@pytest.mark.slow
+def test_multi_sync_app_exits(tmp_path):
+    # torchrl's shared-memory weight sync scheme shuts itself down from __del__ at interpreter
+    # exit, where starting its queue's feeder thread deadlocks: the app wrote everything and hung
+    # (seen with the shipped state checkpoint; the tiny image policy above exited)
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    checkpoint = Path(__file__).resolve().parents[1] / "checkpoints" / "needle_state.pt"
+    args = [sys.executable, "-m", "tdhd_rl.evaluate", "collector=multi_sync", "strategy=fixed", "strategy.s=5",
+            f"checkpoint={checkpoint}", "env=needle_reach", "env.max_steps=30",
+            "episodes=2", "num_envs=2", "chunks_per_batch=2", "threads=2", "video.episodes=0",
+            f"hydra.run.dir={tmp_path / 'run'}"]
+    try:
+        subprocess.run(args, check=True, cwd=tmp_path, capture_output=True, timeout=90)
+    except subprocess.TimeoutExpired:
+        pytest.fail("python -m tdhd_rl.evaluate collector=multi_sync did not exit within 90 s")
+    assert (tmp_path / "run" / "episodes.csv").exists()
+
+
 def test_unknown_collector_is_named(tiny_checkpoint, tmp_path):
     from tdhd_rl.evaluate import evaluate
 
