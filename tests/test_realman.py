@@ -80,6 +80,10 @@ def make_driver(sdk, emu):
 
     def make(**kwargs):
         addresses = kwargs.pop("addresses", None) or emu.addresses()
+        # the emulator answers from a thread of this process: give its handshake reply the time a
+        # loaded CI machine needs (a 1 s default timed out in 2 of 11 runs of a clean-clone suite,
+        # and the SDK did not connect again in that process afterwards)
+        kwargs.setdefault("connect_timeout_ms", 5000)
         driver = RealManDriver(**addresses, **kwargs)
         drivers.append(driver)
         return driver
