@@ -117,12 +117,7 @@ def main(argv=None) -> dict:
                  "video.episodes=0", f"out_dir={args.out}"]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose("evaluate", overrides=overrides)
-    load = evaluate.load_policy
-    evaluate.load_policy = lambda path, **kwargs: router  # the app's own loop and reports, this policy
-    try:
-        metrics = evaluate.evaluate(cfg)
-    finally:
-        evaluate.load_policy = load
+    metrics = evaluate.evaluate(cfg, policy=router)  # the app's own loop and reports, this policy
     print(f"{args.env}: {args.checkpoint}, routed {', '.join(args.route) or 'nothing'}; fixed s = {args.s}")
     for name, r in metrics["rates"].items():
         lo, hi = r["ci95"]

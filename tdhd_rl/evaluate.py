@@ -141,10 +141,13 @@ def make_collector(cfg: dict, policy, strategy, makers):
     return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False, **devices)
 
 
-def evaluate(cfg) -> dict:
+def evaluate(cfg, policy=None) -> dict:
+    """Run ``cfg`` (an evaluate config); ``policy`` (optional): the module to evaluate instead of
+    ``cfg.checkpoint``'s (anything the execution stack takes, e.g. scripts/stage_routed_eval.py's
+    router), whose ``config`` then stands for the checkpoint's."""
     cfg = validate(cfg)
     torch.set_num_threads(int(cfg["threads"]))
-    policy = load_policy(cfg["checkpoint"]).eval().to(cfg["device"])
+    policy = (load_policy(cfg["checkpoint"]) if policy is None else policy).eval().to(cfg["device"])
     cfg = {**cfg, "policy_variant": policy.config.variant,
            "observation": env_observation(policy.observation, cfg["env"].get("observation"), checkpoint=cfg["checkpoint"])}
     strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy
