@@ -80,10 +80,6 @@ def make_driver(sdk, emu):
 
     def make(**kwargs):
         addresses = kwargs.pop("addresses", None) or emu.addresses()
-        # the emulator answers from a thread of this process: give its handshake reply the time a
-        # loaded CI machine needs (a 1 s default timed out in 2 of 11 runs of a clean-clone suite,
-        # and the SDK did not connect again in that process afterwards)
-        kwargs.setdefault("connect_timeout_ms", 5000)
         driver = RealManDriver(**addresses, **kwargs)
         drivers.append(driver)
         return driver
@@ -284,6 +280,21 @@ def test_reconnect_after_controller_restart(driver, emu, sim):
     driver.reconnect()
     assert driver.connected
     driver.send_targets(driver.read_state().joints(), np.full((2, 2), 0.3))
+
+
+def test_repeated_controller_restarts(driver, emu, sim):
+    """The SDK's multi-thread modes end their receive thread for good when its ``select`` fails
+    (EBADF: a handle deleted while the thread builds its descriptor set); a controller restart
+    with a reconnect made that likely, and afterwards no call of the process got a reply."""
+    for cycle in range(25):
+        emu.stop()
+        with pytest.raises((ConnectionLost, DriverTimeout)):
+            driver.read_state()
+        with pytest.raises(ConnectionLost):
+            driver.reconnect()
+        emu.start()
+        driver.reconnect()  # raised ConnectionLost ("no reply within ...") once the thread had ended
+        assert driver.read_state().joints().shape == (2, 6), cycle
 
 
 def test_joint_limit_rejection(driver, sim, emu):

@@ -19,13 +19,18 @@ a ``set_gripper_position`` (one round trip) only for an arm whose gripper positi
 the last one sent. Per ``read_state``: ``get_current_arm_state`` and, with
 ``read_instrument=True``, ``get_gripper_state`` per arm (two round trips per arm).
 
-**The SDK's process-wide state.** ``rm_init`` (the first ``RoboticArm(mode)``) starts the SDK's
-threads; it runs once per process (:func:`load_sdk`). ``RoboticArm.rm_destroy()`` stops them for
-good (a later ``rm_init`` does not bring connections back in SDK 1.1.6), so this module never
-calls it; the threads end with the process. ``rm_set_timeout`` is global to the process: every
-connected driver shares the last value set. The SDK's receive thread takes up new connections
-with a latency of about 0.2 s, so :meth:`RealManDriver.connect` performs the handshake under
-``connect_timeout_ms`` and only then sets ``timeout_ms`` for the control calls.
+**The SDK's process-wide state.** ``rm_init`` (the first ``RoboticArm(mode)``) runs once per
+process (:func:`load_sdk`), in single-thread mode: each call sends its request and reads its
+reply in the calling thread. The SDK's dual- and triple-thread modes add a receive thread
+(``thread_socket_receive``) that returns for good when its ``select`` fails with anything but
+``EINTR``; a handle deleted while that thread builds its descriptor set (a reconnect after the
+controller closed the link) gives ``EBADF``, and from then on no call in the process gets a
+reply (``tests/test_realman.py::test_repeated_controller_restarts``).
+``RoboticArm.rm_destroy()`` stops the SDK for good (a later ``rm_init`` does not bring
+connections back in SDK 1.1.6), so this module never calls it. ``rm_set_timeout`` is global to
+the process: every connected driver shares the last value set. :meth:`RealManDriver.connect`
+performs the handshake under ``connect_timeout_ms`` and only then sets ``timeout_ms`` for the
+control calls.
 """
 from __future__ import annotations
 
@@ -76,7 +81,8 @@ def gripper_to_jaw(position: float) -> float:
 
 def load_sdk():
     """Import RealMan's SDK and initialise it once for this process (``rm_init`` in
-    three-thread mode); returns the ``Robotic_Arm.rm_robot_interface`` module."""
+    single-thread mode, see the module docstring); returns the ``Robotic_Arm.rm_robot_interface``
+    module."""
     global _SDK
     with _SDK_LOCK:
         if _SDK is not None:
@@ -89,7 +95,7 @@ def load_sdk():
             ) from exc
         out = io.StringIO()
         with contextlib.redirect_stdout(out):  # it prints the C API version
-            rm.RoboticArm(rm.rm_thread_mode_e.RM_TRIPLE_MODE_E)
+            rm.RoboticArm(rm.rm_thread_mode_e.RM_SINGLE_MODE_E)
         log.debug("RealMan SDK initialised: %s", out.getvalue().strip())
         _SDK = rm
         return rm
