@@ -323,6 +323,43 @@ def test_disturbances_run():
     env.close()
 
 
+def _eval_disturbances() -> dict:
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(overrides=["+env=needle", "+disturbances=eval"])
+    return dict(cfg.env.disturbances)
+
+
+def test_setpoint_under_latency_is_the_newest_command():
+    """Under control latency the privileged setpoint is the command still in flight, so an
+    expert planning from it keeps its speed (from the applied target it moved at half speed)."""
+    for latency in (0, 2):
+        env = make_env("needle_reach", privileged=True, seed=0, disturbances=dict(latency=latency))
+        td = make_expert(env)(env.reset())
+        applied = env.scene.targets["left"]["pos"].copy()
+        action = td[keys.ACTION]
+        td.set(keys.RENDER, torch.tensor(False))
+        out = env.step(td)["next"]
+        setpoint = out[keys.PRIVILEGED, "target_left_pos"].numpy()
+        if latency:  # nothing applied yet: the arm holds, the setpoint is the command sent
+            np.testing.assert_allclose(env.scene.targets["left"]["pos"], applied)
+            np.testing.assert_allclose(setpoint, action[:3].double().numpy())
+        else:
+            np.testing.assert_allclose(setpoint, env.scene.targets["left"]["pos"])
+        env.close()
+
+
+@pytest.mark.parametrize(("task", "seed"), [("needle_reach", 32), ("needle_reach", 34), ("needle_regrasp", 0),
+                                            ("needle_regrasp", 1), ("needle_regrasp", 2)])
+def test_needle_experts_under_the_evaluation_disturbances(task, seed):
+    """Seeds the experts failed under +disturbances=eval: the reach ran out of its 150 steps at
+    half speed (latency), the regrasp's right arm waited at home until the handover and then
+    hovered 1 mm off its close tolerance while the held needle swayed."""
+    env = make_env(task, privileged=True, seed=seed, disturbances=_eval_disturbances())
+    rollout = rollout_expert(env, env.max_steps)
+    assert bool(rollout["next", keys.SUCCESS, env.stages[-1]].any()), (task, seed, rollout.shape[0])
+    env.close()
+
+
 def test_an_episode_depends_on_its_seed_only():
     # the same seed after other episodes gives the same trajectory as in a fresh env
     fresh = make_env("needle_pick", privileged=True, seed=5)

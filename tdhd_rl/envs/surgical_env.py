@@ -162,7 +162,7 @@ class SurgicalEnv(EnvBase):
             pos, quat = scene.tcp_pose(side)
             out[f"tcp_{side}_pos"], out[f"tcp_{side}_quat"] = pos, quat
             out[f"jaw_{side}"] = scene.jaw_angles(side)
-            out[f"target_{side}_pos"] = scene.targets[side]["pos"]
+            out[f"target_{side}_pos"] = self._setpoint(side)
         out.update(self.suite.privileged(scene, grasp_t=self._style_t))
         out["grasped"] = np.array([scene.grasped(s) for s in ARMS], dtype=np.float32)
         out["style"] = self._style.astype(np.float32)
@@ -172,6 +172,17 @@ class SurgicalEnv(EnvBase):
         if self._tracked:
             out["tracked"] = self.suite.tracked_truth(scene)
         return out
+
+    def _setpoint(self, side: str) -> np.ndarray:
+        """The TCP position ``side`` was last commanded to: under control latency the newest
+        command still in flight (what the scripted experts plan their next step from, as a
+        robot's trajectory generator continues from its last command; planning from the applied
+        target instead halves their speed at one step of latency), else the applied target."""
+        queue = getattr(self, "_queue", None)  # None while the specs are built
+        if queue:
+            i = ARMS.index(side)
+            return np.asarray(queue[-1][7 * i: 7 * i + 3], dtype=np.float64)
+        return self.scene.targets[side]["pos"]
 
     def _frame(self) -> dict:
         return self.suite.frame(self.scene)

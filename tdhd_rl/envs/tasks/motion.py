@@ -46,9 +46,10 @@ def toward(current: np.ndarray, goal: np.ndarray, speed: float) -> np.ndarray:
 
 
 def approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, close: bool,
-             height: float = GRASP_HEIGHT, open_jaw: float = JAW_OPEN):
+             height: float = GRASP_HEIGHT, open_jaw: float = JAW_OPEN, close_xy: float = 0.0008):
     """Hover above ``point``, descend with open jaws to ``height`` above it, close when there
-    (if ``close``)."""
+    (if ``close``): the measured TCP within ``close_xy`` [m] of it sideways and at most 1 mm
+    above the grasp height."""
     tcp, quat, jaw = priv[f"tcp_{side}_pos"], priv[f"tcp_{side}_quat"], priv[f"jaw_{side}"]
     # motion is planned from the current setpoint (as a robot reports it), not the measured
     # pose: stepping from the measurement would integrate the tracking error
@@ -60,7 +61,7 @@ def approach(priv: dict, side: str, point: np.ndarray, tangent: np.ndarray, clos
     xy_err = float(np.linalg.norm(tcp[:2] - grasp[:2]))
     if float(jaw.mean()) < 0.05:  # closed on nothing: open and start over
         return setpoint + np.array([0.0, 0.0, 0.002]), goal_quat, open_jaw
-    if xy_err < 0.0008 and tcp[2] < grasp[2] + 0.001:
+    if xy_err < close_xy and tcp[2] < grasp[2] + 0.001:
         return grasp, goal_quat, (JAW_CLOSED if close else open_jaw)
     if xy_err < 0.0015 or (xy_err < 0.003 and tcp[2] < hover_z - 0.004):
         # above the target (or already low and nearly there): descend, correcting sideways

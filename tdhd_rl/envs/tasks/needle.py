@@ -23,7 +23,7 @@ import numpy as np
 
 from tdhd_rl.envs.geometry import quat_rotate
 from tdhd_rl.envs.platform import tool_orientation
-from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN, MAX_SPEED, action, approach, hold, toward
+from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN, MAX_SPEED, action, approach, hold, jaw_quat, toward
 from tdhd_rl.envs.tasks.spec import REACH_TOLERANCE, TaskSpec
 from tdhd_rl.envs.tasks.suite import Suite
 
@@ -101,11 +101,16 @@ def expert_action(priv: dict, stage: str) -> np.ndarray:
             tangent = priv["left_grasp_tangent"]
             aligned = abs(float(tangent[0])) > 0.97 * float(np.linalg.norm(tangent[:2]))
             held_still = aligned and np.linalg.norm(priv["tcp_left_pos"] - handover) < 0.004
-            right = (
-                approach(priv, "right", priv["right_grasp_point"], priv["right_grasp_tangent"], close=True)
-                if held_still
-                else hold(priv, "right", jaw=JAW_OPEN)
-            )
+            if held_still:
+                # the held needle sways (slips, actuation noise): close within 1.5 mm, across the
+                # wire the open jaws still take it
+                right = approach(priv, "right", priv["right_grasp_point"], priv["right_grasp_tangent"], close=True,
+                                 close_xy=0.0015)
+            else:  # wait above the end it will take, jaws open and turned across it
+                point = priv["right_grasp_point"]
+                hover = point + np.array([0.0, 0.0, float(priv["style"][1])])
+                right = (toward(priv["target_right_pos"], hover, speed),
+                         jaw_quat("right", point, priv["right_grasp_tangent"], priv["tcp_right_quat"]), JAW_OPEN)
         elif grasped_right:
             left = hold(priv, "left", jaw=JAW_OPEN)  # release, stay put
             right = hold(priv, "right", jaw=JAW_CLOSED)
