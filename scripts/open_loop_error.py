@@ -8,7 +8,9 @@ to the expert ("bias") and the samples' spread around their mean. A policy that 
 open-loop has a small bias at k = 0, where the expert's action is within ~2 mm of the measured
 TCP. Also per phase: how far (in xy) the point where the chunk ends the reach is from where
 the expert's ends, on the frames whose chunk covers the episode's last step: the error of the
-target the policy located. (docs/results.md uses it to find the masked-padding error.)
+target the policy located; and the k = 0 bias as a signed vector (x, y, z; median per axis),
+which says which way the policy is off. (docs/results.md uses it to find the masked-padding
+error, and the reach's aim into the pad.)
 
     python scripts/open_loop_error.py --checkpoint checkpoints/pi0_needle.pt --data-dir data/needle \\
         --task needle_reach --split test --episodes 16
@@ -67,6 +69,7 @@ def main(argv=None) -> dict:
         raise FileNotFoundError(f"no {args.split} episodes of {args.task} under {args.data_dir}")
     per_k = {k: [] for k in STEPS}
     phases = {name: {"bias": [], "spread": []} for name in ("start", "middle", "end")}
+    signed = {name: [] for name in ("start", "middle", "end")}  # k = 0 sample mean - expert, xyz
     # where the chunk says the reach ends against where the expert's ends (frames whose chunk
     # covers the episode's last action): the target the policy located, in xy
     endpoint = {name: [] for name in ("start", "middle", "end")}
@@ -82,6 +85,7 @@ def main(argv=None) -> dict:
             mean = left[:, 0].mean(0)
             phase = ("start", "middle", "end")[min(2, 3 * t // n)]
             phases[phase]["bias"].append(float(np.linalg.norm(mean - actions[t]) * 1000))
+            signed[phase].append((mean - actions[t]) * 1000)
             phases[phase]["spread"].append(float(np.linalg.norm(left[:, 0] - mean, axis=-1).mean() * 1000))
             if n - 1 - t < left.shape[1]:
                 end = left[:, n - 1 - t, :2].mean(0)
@@ -91,6 +95,7 @@ def main(argv=None) -> dict:
         "per_k_median_mm": {k: float(np.median(v)) for k, v in per_k.items() if v},
         "k0_by_phase_median_mm": {name: {m: float(np.median(v)) for m, v in d.items() if v} for name, d in phases.items()},
         "endpoint_xy_median_mm": {name: float(np.median(v)) for name, v in endpoint.items() if v},
+        "k0_signed_bias_median_mm": {name: np.median(np.stack(v), axis=0).round(2).tolist() for name, v in signed.items() if v},
     }
     print(f"{args.checkpoint} on {len(files)} {args.split} episodes of {args.task} (left TCP target, mm):")
     for k, v in summary["per_k_median_mm"].items():
@@ -99,6 +104,8 @@ def main(argv=None) -> dict:
         print(f"  k=0, {name:6s} of the episode: bias {d.get('bias', float('nan')):5.2f}  spread {d.get('spread', float('nan')):5.2f}")
     for name, v in summary["endpoint_xy_median_mm"].items():
         print(f"  end point of the chunk vs the expert's, {name:6s} of the episode: {v:5.2f} in xy")
+    for name, v in summary["k0_signed_bias_median_mm"].items():
+        print(f"  k=0 policy - expert (x, y, z), {name:6s} of the episode: " + ", ".join(f"{c:+6.2f}" for c in v))
     if args.json:
         write_text_atomic(args.json, json.dumps(summary, indent=1))
     return summary

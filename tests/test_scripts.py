@@ -71,6 +71,10 @@ def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys, tiny_policy_con
     assert summary["episodes"] == 1 and summary["per_k_median_mm"][0] > 0
     # one sample per frame has no spread around its own mean
     assert all(d["spread"] == 0.0 for d in summary["k0_by_phase_median_mm"].values())
+    # the signed bias: one median per axis and phase
+    for phase, vec in summary["k0_signed_bias_median_mm"].items():
+        assert len(vec) == 3 and "policy - expert (x, y, z)" in out
+        assert np.linalg.norm(vec) > 0
 
 
 def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
