@@ -282,11 +282,13 @@ def test_reconnect_after_controller_restart(driver, emu, sim):
     driver.send_targets(driver.read_state().joints(), np.full((2, 2), 0.3))
 
 
+@pytest.mark.slow
 def test_repeated_controller_restarts(driver, emu, sim):
     """The SDK's multi-thread modes end their receive thread for good when its ``select`` fails
-    (EBADF: a handle deleted while the thread builds its descriptor set); a controller restart
-    with a reconnect made that likely, and afterwards no call of the process got a reply."""
-    for cycle in range(25):
+    (a handle deleted while the thread builds its descriptor set); a controller restart with a
+    reconnect did that after 1 to 51 cycles (six runs), and afterwards no call of the
+    process got a reply. 100 cycles: about 25 s."""
+    for cycle in range(100):
         emu.stop()
         with pytest.raises((ConnectionLost, DriverTimeout)):
             driver.read_state()

@@ -24,8 +24,9 @@ process (:func:`load_sdk`), in single-thread mode: each call sends its request a
 reply in the calling thread. The SDK's dual- and triple-thread modes add a receive thread
 (``thread_socket_receive``) that returns for good when its ``select`` fails with anything but
 ``EINTR``; a handle deleted while that thread builds its descriptor set (a reconnect after the
-controller closed the link) gives ``EBADF``, and from then on no call in the process gets a
-reply (``tests/test_realman.py::test_repeated_controller_restarts``).
+controller closed the link) makes it fail with ``EBADF``, and from then on no call in the process
+gets a reply (``tests/test_realman.py::test_repeated_controller_restarts``,
+docs/realman_protocol.md).
 ``RoboticArm.rm_destroy()`` stops the SDK for good (a later ``rm_init`` does not bring
 connections back in SDK 1.1.6), so this module never calls it. ``rm_set_timeout`` is global to
 the process: every connected driver shares the last value set. :meth:`RealManDriver.connect`
