@@ -178,7 +178,7 @@ class SurgicalEnv(EnvBase):
         command still in flight (what the scripted experts plan their next step from, as a
         robot's trajectory generator continues from its last command; planning from the applied
         target instead halves their speed at one step of latency), else the applied target."""
-        queue = getattr(self, "_queue", None)  # None while the specs are built
+        queue = self._queue  # None while the specs are built
         if queue:
             i = ARMS.index(side)
             return np.asarray(queue[-1][7 * i: 7 * i + 3], dtype=np.float64)
@@ -399,6 +399,7 @@ class SurgicalEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
     _reference = None
+    _queue = None  #: actions in flight under control latency (set in __init__ after the specs)
     _style = np.zeros(3)
     _style_t = (0.0, 1.0)
     _stage = 0
