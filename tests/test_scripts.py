@@ -166,3 +166,35 @@ def test_stage_routed_eval_sends_each_stage_to_its_checkpoint(tmp_path, capsys):
         assert torch.equal(out[:, 0], own) is same
     with pytest.raises(SystemExit, match="expected STAGE=CKPT"):
         script.main(["--checkpoint", str(a), "--route", "lift=x", "--env", "needle", "--out", str(tmp_path / "x")])
+
+
+def test_chunk_mlp_probe_trains_and_evaluates(tmp_path, capsys):
+    from tdhd_rl.collect import run as collect
+
+    collect(dict(suite="needle", tasks=["needle"], episodes_per_task=2, train_fraction=0.5, out_dir=str(tmp_path / "data"),
+                 observation="state", seed=0, max_attempts=3, workers=1))
+    script = load_script("chunk_mlp_probe")
+    summary = script.main(["--data-dir", str(tmp_path / "data"), "--tasks", "needle", "--prediction", "sample",
+                           "--steps", "20", "--batch-size", "16", "--episodes", "1", "--out", str(tmp_path / "probe")])
+    assert "needle: chunk MLP (sample), fixed s = 25" in capsys.readouterr().out
+    assert set(summary["rates"]) >= {"reach", "pick", "regrasp", "e2e"}
+    assert all(v > 0 for v in summary["k0_left_error_mm"].values())
+    assert (tmp_path / "probe" / "probe.json").exists() and (tmp_path / "probe" / "episodes.csv").exists()
+    with pytest.raises(SystemExit):
+        script.main(["--data-dir", str(tmp_path / "data"), "--tasks", "needle,tissue", "--out", str(tmp_path / "x")])
+
+
+def test_chunk_mlp_probe_sample_head_lands_on_its_last_prediction():
+    import torch
+
+    script = load_script("chunk_mlp_probe")
+    model = script.ChunkMLP(5, 4, 3, "sample", width=16)
+    x = torch.randn(2, 5)
+    g = torch.Generator().manual_seed(0)
+    out = model.sample(x, g)
+    z = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(0))
+    for i in range(script.NUM_STEPS - 1):
+        tau = torch.tensor(1.0 - i / script.NUM_STEPS)
+        z = z - (z - model.head(x, z, tau)) / tau / script.NUM_STEPS
+    last = model.head(x, z, torch.tensor(1.0 / script.NUM_STEPS))  # the last step from tau = 1/N lands on it
+    torch.testing.assert_close(out, last, rtol=1e-4, atol=1e-5)

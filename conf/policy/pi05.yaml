@@ -12,4 +12,5 @@ head_dim: 16
 num_steps: 10
 num_samples: 2        # K = 2 for TDHD; 1 for the fixed-horizon baselines
 eps: 0.1              # z2 = z1 + eps * eta
+prediction: velocity  # what the expert's head predicts: velocity (openpi) or sample (the clean chunk; docs/policy.md)
 normalization: quantile

@@ -35,6 +35,10 @@ class ActionExpert(nn.Module):
     the work that depends on ``x``: :meth:`time_conditioning` (depends on ``tau`` alone: computed
     for all steps of the fixed schedule at once), :meth:`context` (depends on the prefix alone:
     once per chunk) and :meth:`velocity`.
+
+    The output head predicts what ``config.prediction`` names (:meth:`head`): the velocity
+    itself, or (``"sample"``) the clean chunk ``A_hat``, from which :meth:`velocity` forms
+    ``(x - A_hat) / tau``, the velocity of the straight path through ``x`` that ends at ``A_hat``.
     """
 
     def __init__(self, config: PolicyConfig):
@@ -56,11 +60,17 @@ class ActionExpert(nn.Module):
         self.norm = RMSNorm(w)
         self.action_out = nn.Linear(w, cfg.action_dim)
 
-    def forward(self, x, tau, kv, prefix_mask, state=None):
+    def forward(self, x, tau, kv, prefix_mask, state=None, *, head: bool = False):
+        """The velocity ``[B, K, H, A]`` at ``x`` and ``tau`` (``head=True``: the output head's
+        prediction instead, what the loss compares: the velocity or the clean chunk, per
+        ``config.prediction``)."""
         batch, samples = x.shape[:2]
-        cond = self.time_conditioning(tau.expand(batch, samples).reshape(-1))
+        tau = tau.expand(batch, samples).reshape(-1)
+        cond = self.time_conditioning(tau)
         context = self.context(kv, prefix_mask, state, samples)
-        return self.velocity(x.flatten(0, 1), cond, context).unflatten(0, (batch, samples))
+        x = x.flatten(0, 1)
+        out = self.head(x, cond, context) if head else self.velocity(x, cond, context, tau)
+        return out.unflatten(0, (batch, samples))
 
     def time_conditioning(self, tau: torch.Tensor) -> torch.Tensor:
         """``[*T]`` flow times -> ``[*T, n, 1, w]``, everything of the velocity that depends on
@@ -91,10 +101,19 @@ class ActionExpert(nn.Module):
             state_token = self.state_in(state)[:, None, None].expand(-1, num_samples, -1, -1).reshape(n, 1, -1)
         return ExpertContext(prefix_kv.unbind(0), bias, state_token)
 
-    def velocity(self, x, cond, context: ExpertContext) -> torch.Tensor:
+    def velocity(self, x, cond, context: ExpertContext, tau) -> torch.Tensor:
         """``x`` ``[N, H, A]`` (N = B x K, trajectory-major as :meth:`context` lays them out),
         ``cond`` from :meth:`time_conditioning` (``[N, n, 1, w]``, or ``[n, 1, w]`` for a time
-        shared by all) -> the velocity ``[N, H, A]``."""
+        shared by all) at flow time ``tau`` (a scalar or ``[N]``, > 0) -> the velocity ``[N, H, A]``."""
+        out = self.head(x, cond, context)
+        if self.config.prediction == "velocity":
+            return out
+        tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device)
+        return (x - out) / (tau.reshape(-1, 1, 1) if tau.dim() else tau)
+
+    def head(self, x, cond, context: ExpertContext) -> torch.Tensor:
+        """The output head's prediction ``[N, H, A]`` (arguments as :meth:`velocity`): the
+        velocity, or the clean chunk with ``config.prediction = "sample"``."""
         cfg = self.config
         mods = cond.unbind(-3)
         tokens = self.action_in(x) + self.pos

@@ -7,7 +7,9 @@ from tdhd_rl import keys
 from tdhd_rl.modules.normalization import FRAME_REFERENCES
 from tdhd_rl.observation import check_observation_mode, observation_groups
 
-__all__ = ["PolicyConfig"]
+__all__ = ["PREDICTIONS", "PolicyConfig"]
+
+PREDICTIONS = ("velocity", "sample")  #: what the action expert's head predicts (PolicyConfig.prediction)
 
 
 @dataclass
@@ -89,6 +91,11 @@ class PolicyConfig:
     stats_instructions: tuple[str, ...] = ()
     tracked_group: int = 3  #: tracked dims per prefix token (3: one token per tracked 3-D point; the last one zero-padded)
     time_beta: tuple[float, float] = (1.5, 1.0)  #: training time distribution Beta(a, b) * 0.999 + 0.001 (openpi)
+    #: what the action expert's output head predicts: ``"velocity"`` (pi0, openpi: ``v = z - A``
+    #: directly) or ``"sample"``, the clean chunk ``A_hat`` with the velocity taken as
+    #: ``(x_tau - A_hat) / tau``: the same flow and Euler loop, trained with the loss on ``A_hat``
+    #: (docs/policy.md, "Sample prediction")
+    prediction: str = "velocity"
     extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
 
     def __post_init__(self):
@@ -113,6 +120,8 @@ class PolicyConfig:
         elif self.tracked_dim is not None:
             raise ValueError(f"tracked_dim={self.tracked_dim!r} is only read with 'state' in the observation mode, "
                              f"got observation={self.observation!r}: leave it None.")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}.")
         if self.normalization not in ("zscore", "quantile"):
             raise ValueError(f"normalization must be 'zscore' or 'quantile', got {self.normalization!r}.")
         for name in ("action_dim", "state_dim", "horizon", "width", "expert_width", "depth", "heads",

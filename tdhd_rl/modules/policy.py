@@ -207,8 +207,9 @@ PADDING_MODES = ("mask", "hold")  #: what FlowMatchingLoss does with the steps p
 
 
 class FlowMatchingLoss(nn.Module):
-    """Flow-matching BC loss: ``x_tau = tau z + (1 - tau) A``, target ``z - A``, MSE over the
-    valid chunk steps: ``"action_is_pad"`` marks the steps past an episode end, which repeat the
+    """Flow-matching BC loss: ``x_tau = tau z + (1 - tau) A``, target ``z - A`` (or, with
+    ``config.prediction = "sample"``, the clean chunk ``A`` itself), MSE over the valid chunk
+    steps: ``"action_is_pad"`` marks the steps past an episode end, which repeat the
     episode's last action as expert input and are left out of the loss. With delta actions
     (``config.delta_action_dims``) the target is taken relative to ``("observation", "state")``.
     ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
@@ -258,8 +259,10 @@ class FlowMatchingLoss(nn.Module):
         tau = (u ** (1.0 / a) if b == 1.0 else self.time_dist.sample((n, 1))).to(target) * 0.999 + 0.001
         x_tau = tau[..., None, None] * noise + (1 - tau[..., None, None]) * target
         kv = td.get(keys.KV_CACHE)
-        v = policy.sampler.expert(x_tau, tau, kv, td.get(keys.PREFIX_MASK), td.get(keys.NORM_STATE))
-        err = (v - (noise - target)).pow(2).mean(-1).squeeze(1)  # [B, H]
+        out = policy.sampler.expert(x_tau, tau, kv, td.get(keys.PREFIX_MASK), td.get(keys.NORM_STATE), head=True)
+        # the head's target: the velocity z - A, or (prediction "sample") the clean chunk A
+        goal = target if policy.config.prediction == "sample" else noise - target
+        err = (out - goal).pow(2).mean(-1).squeeze(1)  # [B, H]
         loss = (err * valid).sum() / valid.sum().clamp_min(1)
         return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
 

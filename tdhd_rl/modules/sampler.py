@@ -73,10 +73,10 @@ def euler_integrate(expert: ActionExpert, noise, kv, prefix_mask, state, num_ste
             weights = weights.unsqueeze(1).expand(batch, samples, weights.shape[-1]).flatten(0, 1).to(x)
     for n, cond in enumerate(conds.unbind(0)):
         if guidance is None:
-            v = expert.velocity(x, cond, context)
+            v = expert.velocity(x, cond, context, taus[n])
             model_v = v
         else:
-            v, model_v = guided_velocity(lambda y, c=cond: expert.velocity(y, c, context), x, taus[n], target, weights,
+            v, model_v = guided_velocity(lambda y, c=cond, t=taus[n]: expert.velocity(y, c, context, t), x, taus[n], target, weights,
                                          max_guidance_weight)
         if n >= first:
             estimates.append(x - taus[n] * model_v)
