@@ -97,11 +97,12 @@ train-needle-state: $(STAMP)
 	mkdir -p checkpoints && cp runs/needle_state/policy.pt $(NEEDLE_STATE_CKPT)
 
 # the tissue policy: whole-suite episodes (one episode runs reach, lift and resection), data seed
-# 20000; pi0_object_staged (per-stage action statistics), stage-balanced batches
+# 20000; pi0_object_staged (per-stage action statistics), stage-balanced batches, chunks of
+# H = 25 steps and a sample (clean-chunk) head (docs/policy.md, "Sample prediction")
 train-tissue-state: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(STATE_EPISODES) seed=20000
 	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_object_staged balance=stage data_dir=data/tissue_suite \
-		out_dir=runs/tissue_state seed=0 steps=10000 threads=1
+		policy.horizon=25 policy.prediction=sample out_dir=runs/tissue_state seed=0 steps=10000 threads=1
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_state/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_state.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_state/policy.pt $(TISSUE_STATE_CKPT)
