@@ -30,7 +30,8 @@ TISSUE_RUN ?= runs/pi0_tissue
 TISSUE_CKPT ?= checkpoints/pi0_tissue.pt
 TISSUE_STRATEGY ?= tdhd_pi0_tissue
 REPRO ?= runs/reproduce
-STATE_EPISODES ?= 200
+NEEDLE_STATE_EPISODES ?= 1000
+TISSUE_STATE_EPISODES ?= 400
 
 .PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state reproduce reproduce-needle reproduce-tissue clean
 
@@ -87,22 +88,25 @@ train-tissue: $(STAMP)
 	mkdir -p $(dir $(TISSUE_CKPT)) && cp $(TISSUE_RUN)/policy.pt $(TISSUE_CKPT)
 
 # the tracked-state policies (docs/results.md, "Tracked-state policies"): state-only collections
-# (nothing rendered), 200 episodes per subtask (the needle: subtask episodes, data seed 0);
-# pi0_object (TCP targets in the object frame), training seed 0, 10000 steps of batch 64 on one thread
+# (nothing rendered). The needle policy: 1000 whole-suite episodes (one episode runs reach, pick
+# and regrasp), data seed 20000; pi0_object (TCP targets in the object frame) with chunks of
+# H = 25 steps, a sample (clean-chunk) head and an action expert of width 96, training seed 0,
+# 15000 steps of batch 64 on one thread
 train-needle-state: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect observation=state out_dir=data/needle_state episodes_per_task=$(STATE_EPISODES) seed=0
-	$(BIN)/python -m tdhd_rl.train policy=pi0_object data_dir=data/needle_state out_dir=runs/needle_state seed=0 steps=10000 threads=1
-	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_state/policy.pt data_dir=data/needle_state \
+	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
+	$(BIN)/python -m tdhd_rl.train policy=pi0_object 'tasks=[needle]' data_dir=data/needle_suite policy.horizon=25 policy.prediction=sample \
+		policy.expert_width=96 out_dir=runs/needle_state seed=0 steps=15000 threads=1
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_state/policy.pt data_dir=data/needle_suite 'tasks=[needle]' \
 		out=conf/strategy/tdhd_needle_state.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/needle_state/policy.pt $(NEEDLE_STATE_CKPT)
 
-# the tissue policy: whole-suite episodes (one episode runs reach, lift and resection), data seed
-# 20000; pi0_object_staged (per-stage action statistics), stage-balanced batches, chunks of
-# H = 25 steps and a sample (clean-chunk) head (docs/policy.md, "Sample prediction")
+# the tissue policy: 400 whole-suite episodes (one episode runs reach, lift and resection), data
+# seed 20000; pi0_object_staged (per-stage action statistics), stage-balanced batches, chunks of
+# H = 25 steps and a sample (clean-chunk) head (docs/policy.md, "Sample prediction"), 20000 steps
 train-tissue-state: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(STATE_EPISODES) seed=20000
+	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
 	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_object_staged balance=stage data_dir=data/tissue_suite \
-		policy.horizon=25 policy.prediction=sample out_dir=runs/tissue_state seed=0 steps=10000 threads=1
+		policy.horizon=25 policy.prediction=sample out_dir=runs/tissue_state seed=0 steps=20000 threads=1
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_state/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_state.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_state/policy.pt $(TISSUE_STATE_CKPT)

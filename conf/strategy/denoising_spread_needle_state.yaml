@@ -1,10 +1,10 @@
 # DenoisingSpreadGate thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
-#   checkpoint=checkpoints/needle_state.pt data_dir=/work/data/needle_state split=test
+#   checkpoint=checkpoints/needle_state.pt data_dir=data/needle_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 13.70 steps.
+# on those chunks the rule picks a mean executed length of 16.65 steps.
 _target_: tdhd_rl.transforms.DenoisingSpreadGate
-theta_abs: 0.163894
-r_thresh: 1.54669
+theta_abs: 0.16992
+r_thresh: 1.41327
 s_min: 5
 s_max: 25
 xi: 1.0e-06

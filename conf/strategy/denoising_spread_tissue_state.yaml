@@ -1,10 +1,10 @@
 # DenoisingSpreadGate thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
 #   checkpoint=checkpoints/tissue_state.pt data_dir=data/tissue_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 18.03 steps.
+# on those chunks the rule picks a mean executed length of 18.31 steps.
 _target_: tdhd_rl.transforms.DenoisingSpreadGate
-theta_abs: 0.308027
-r_thresh: 1.55511
+theta_abs: 0.315801
+r_thresh: 1.51468
 s_min: 5
 s_max: 25
 xi: 1.0e-06

@@ -1,10 +1,10 @@
 # TDHDTransform thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
 #   checkpoint=checkpoints/tissue_state.pt data_dir=data/tissue_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 17.80 steps.
+# on those chunks the rule picks a mean executed length of 18.05 steps.
 _target_: tdhd_rl.transforms.TDHDTransform
-theta_abs: 0.141497
-r_thresh: 2.27051
+theta_abs: 0.125338
+r_thresh: 1.82943
 s_min: 5
 s_max: 25
 xi: 1.0e-06
