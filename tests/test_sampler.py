@@ -46,7 +46,8 @@ def reference_layer(layer, y, prefix_k, prefix_v, prefix_mask, cond):
 
 
 def reference_velocity(expert, x, tau, kv, prefix_mask, state):
-    """``x`` ``[B, K, H, A]``, ``tau`` ``[B, K]``: everything recomputed from ``tau``."""
+    """``x`` ``[B, K, H, A]``, ``tau`` ``[B, K]``: everything recomputed from ``tau`` (the
+    velocity, from the clean-chunk head with ``prediction = "sample"``)."""
     cfg = expert.config
     temb = time_embedding(tau, cfg.expert_width)
     tokens = expert.action_in(x) + expert.pos
@@ -60,7 +61,10 @@ def reference_velocity(expert, x, tau, kv, prefix_mask, state):
         cond = expert.time_mlp(temb)
     for layer, layer_kv in zip(expert.layers, kv.unbind(1)):
         tokens = reference_layer(layer, tokens, layer_kv[:, 0], layer_kv[:, 1], prefix_mask, cond)
-    return expert.action_out(reference_norm(expert.norm, tokens[..., -cfg.horizon:, :], None))
+    out = expert.action_out(reference_norm(expert.norm, tokens[..., -cfg.horizon:, :], None))
+    if cfg.prediction == "sample":  # the head is the clean chunk: the straight path's velocity
+        return (x - out) / tau[..., None, None]
+    return out
 
 
 def reference_euler(expert, noise, kv, prefix_mask, state, num_steps):
@@ -84,10 +88,11 @@ def random_expert_inputs(expert, batch, samples, seed=0):
     return noise, kv, mask, state
 
 
-def perturbed_expert(variant, seed=0):
+def perturbed_expert(variant, seed=0, prediction="velocity"):
     """The expert of a tiny policy with every weight redrawn: the default init keeps the
     adaptive norms near identity, which would hide a wrong time path."""
-    expert = make_policy(tiny_policy_config(variant=variant), tokenizer=TOKENIZER, seed=seed).sampler.expert
+    expert = make_policy(tiny_policy_config(variant=variant, prediction=prediction), tokenizer=TOKENIZER,
+                         seed=seed).sampler.expert
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, p in expert.named_parameters():
@@ -96,10 +101,11 @@ def perturbed_expert(variant, seed=0):
     return expert
 
 
+@pytest.mark.parametrize("prediction", ["velocity", "sample"])
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
 @pytest.mark.parametrize("batch,samples", [(1, 1), (1, 2), (3, 2), (2, 3)])
-def test_euler_loop_matches_the_step_by_step_reference(variant, batch, samples):
-    expert = perturbed_expert(variant)
+def test_euler_loop_matches_the_step_by_step_reference(variant, batch, samples, prediction):
+    expert = perturbed_expert(variant, prediction=prediction)
     noise, kv, mask, state = random_expert_inputs(expert, batch, samples)
     with torch.no_grad():
         fast = euler_integrate(expert, noise, kv, mask, state, num_steps=10)
@@ -108,10 +114,11 @@ def test_euler_loop_matches_the_step_by_step_reference(variant, batch, samples):
     torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("prediction", ["velocity", "sample"])
 @pytest.mark.parametrize("variant", ["pi0", "pi05"])
-def test_expert_forward_matches_the_reference_per_sample_times(variant):
+def test_expert_forward_matches_the_reference_per_sample_times(variant, prediction):
     """The training path: one call with a different flow time per trajectory."""
-    expert = perturbed_expert(variant, seed=1)
+    expert = perturbed_expert(variant, seed=1, prediction=prediction)
     x, kv, mask, state = random_expert_inputs(expert, batch=4, samples=2, seed=1)
     tau = torch.rand(4, 2, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
