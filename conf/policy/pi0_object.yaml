@@ -6,6 +6,7 @@
 # relative_tracked=true adds one prefix token per arm, that tracked point minus the arm's TCP
 # (docs/policy.md, "Relative geometry tokens"); tried, not better (docs/results.md).
 #   python -m tdhd_rl.train policy=pi0_object data_dir=data/needle_state out_dir=runs/pi0_object_needle
+# The shipped needle policy adds H = 25, the sample head and expert width 96: make train-needle-state.
 defaults:
   - pi0_state
   - _self_

@@ -1,8 +1,8 @@
 # pi0_object with one row of action statistics per stage (PolicyConfig.stage_stats; docs/policy.md,
 # "Per-stage action statistics"): each stage's targets normalized with that stage's own spread, so a
 # contact stage's millimetres span the model's output range. train fills stats_instructions from the
-# suite. The tissue tracked-state recipe (make train-tissue-state; docs/results.md):
-#   python -m tdhd_rl.train suite=tissue policy=pi0_object_staged 'tasks=[tissue]' balance=stage data_dir=data/tissue_suite
+# suite. The tissue tracked-state recipe, with its overrides (H = 25, the sample head): make
+# train-tissue-state (docs/results.md, "Tracked-state policies").
 defaults:
   - pi0_object
   - _self_
