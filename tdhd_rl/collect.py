@@ -118,6 +118,7 @@ def plan(cfg) -> list[tuple]:
     from tdhd_rl.envs import TASKS
 
     out_dir = Path(cfg["out_dir"])
+    _check_same_split(cfg)
     jobs = []
     for task_index, task in enumerate(cfg["tasks"]):
         if task not in TASKS:  # (validate() checked them; plan() may be called on its own)
@@ -130,6 +131,21 @@ def plan(cfg) -> list[tuple]:
             if not is_complete(episode_path(out_dir, task, index)):
                 jobs.append((cfg, task_index, task, index))
     return jobs
+
+
+def _check_same_split(cfg) -> None:
+    """An episode's split follows its index and the collection's size (the first
+    ``train_fraction`` of ``episodes_per_task`` are train): resuming with another size or
+    fraction would leave the episodes on disk split by the old one."""
+    manifest = Path(cfg["out_dir"]) / "collection.json"
+    if not manifest.exists():
+        return
+    before = json.loads(manifest.read_text())["config"]
+    for key in ("episodes_per_task", "train_fraction"):
+        if before[key] != cfg[key]:
+            raise ValueError(
+                f"collect: {key}={cfg[key]} but the collection in {cfg['out_dir']} was made with {key}={before[key]} "
+                f"({manifest}); its episodes are split by that. Collect into a new out_dir, or pass {key}={before[key]}.")
 
 
 def validate(cfg) -> dict:

@@ -255,3 +255,15 @@ def test_kill_9_leaves_no_corrupt_file_and_rerun_completes(tmp_path):
     files = sorted((tmp_path / "needle_reach").glob("episode_*.hdf5"))
     assert len(files) == 6 and all(is_complete(f) for f in files)
     assert not list((tmp_path / "needle_reach").glob("*.tmp"))
+
+
+def test_collect_refuses_to_extend_a_collection_with_another_split(tmp_path):
+    """A collection's train/test split follows episodes_per_task (the first train_fraction of
+    the indices train): extended to more episodes, the episodes already on disk would keep the
+    old count's split and the collection would differ from a fresh one of the same size."""
+    run(small_cfg(tmp_path, tasks=["needle_reach"], episodes_per_task=2))
+    with pytest.raises(ValueError, match=r"episodes_per_task=4.*episodes_per_task=2"):
+        run(small_cfg(tmp_path, tasks=["needle_reach"], episodes_per_task=4))
+    with pytest.raises(ValueError, match=r"train_fraction=0\.8.*train_fraction=0\.5"):
+        run(small_cfg(tmp_path, tasks=["needle_reach"], train_fraction=0.8))
+    assert len(list((tmp_path / "needle_reach").glob("episode_*.hdf5"))) == 2  # nothing written

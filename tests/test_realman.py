@@ -410,7 +410,10 @@ def test_many_connect_disconnect_cycles(make_driver, emu):
         with pytest.raises(ConnectionLost):
             refused.connect()
     # a leak stays; a socket or thread the SDK is still closing under load goes within seconds
-    bounded = lambda: (lambda t, f: t <= baseline[0] + 1 and f <= baseline[1] + 1)(*process_resources())
+    def bounded():
+        threads, fds = process_resources()
+        return threads <= baseline[0] + 1 and fds <= baseline[1] + 1
+
     assert _eventually(bounded, timeout=5.0), (baseline, process_resources())
     assert _eventually(lambda: emu["left"].client_count == 0 and emu["right"].client_count == 0)
 
