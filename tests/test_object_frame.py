@@ -143,6 +143,25 @@ def test_pi0_object_composes_and_train_fills_the_frame_from_the_suite(state_data
     assert restored.config.delta_reference == "object" and restored.config.delta_state_dims == dims
 
 
+@pytest.mark.parametrize("name, staged", [("pi05_object", False), ("pi05_object_staged", True)])
+def test_pi05_object_configs_put_the_object_frame_on_pi05_state(name, staged):
+    from hydra import compose, initialize_config_dir
+
+    from tdhd_rl.config_schema import TrainConfig, checked
+
+    def policy(choice):
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            return dict(checked(TrainConfig, compose(
+                config_name="train", overrides=[f"policy={choice}", "out_dir=/tmp/unused"]))["policy"])
+
+    cfg, model, frame = policy(name), policy("pi05_state"), policy("pi0_object_staged" if staged else "pi0_object")
+    assert {k: cfg[k] for k in model} == model          # pi05_state's model: variant, normalization, sizes
+    assert cfg["variant"] == "pi05" and cfg["normalization"] == "quantile"
+    assert {k: cfg[k] for k in frame if k.startswith(("delta_", "relative_", "stage", "stats"))} == \
+        {k: v for k, v in frame.items() if k.startswith(("delta_", "relative_", "stage", "stats"))}
+    assert bool(cfg.get("stage_stats")) is staged
+
+
 # -- relative geometry tokens (PolicyConfig.relative_tracked) -------------------------------------
 def test_each_suite_pairs_each_arm_with_its_point():
     needle, tissue = SUITES["needle"], SUITES["tissue"]

@@ -6,7 +6,7 @@ from tensordict import NonTensorStack
 
 from tdhd_rl import keys
 from tdhd_rl.envs.tasks import SUITES
-from tdhd_rl.modules import FlowMatchingLoss, Normalizer, PolicyConfig, load_policy, make_policy, save_policy
+from tdhd_rl.modules import FlowMatchingLoss, Normalizer, compute_stats, PolicyConfig, load_policy, make_policy, save_policy
 from tdhd_rl.modules.normalization import instruction_groups
 from tests.test_object_frame import object_config
 from tests.test_observation_policy import D, observations, train_cfg
@@ -31,6 +31,25 @@ def test_each_element_is_normalized_with_its_groups_row(mode):
         row = Normalizer(14, mode, {k: v[gi] for k, v in stats.items()})
         torch.testing.assert_close(y[i], row.normalize(x[i]))
     torch.testing.assert_close(norm.unnormalize(y, group), x, rtol=1e-4, atol=1e-4)
+
+
+def test_quantile_statistics_of_an_almost_constant_dim_span_its_values():
+    """A stage holds a dim almost constant (the idle arm's jaws or wrist rotation, with a few
+    chunk steps that cross into the next stage): its 1% / 99% quantiles (nearly) coincide, and
+    the few other values must not normalize to +-1e3..1e6."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.ones(1000, 4)
+    x[:5, 0] = 0.0                                            # 0.5% differ: q01 == q99 == 1
+    x[:, 1] = 0.25                                            # constant: -1 and back exactly
+    x[:, 2] = 1.5612 + 1e-4 * torch.randn(1000, generator=g)  # 0.4 mrad wide ...
+    x[:8, 2] += 0.4                                           # ... and 0.8% of it 0.4 rad off
+    x[:, 3] = torch.randn(1000, generator=g)                  # an ordinary dim keeps its quantiles
+    stats = compute_stats(x)
+    norm = Normalizer(4, "quantile", stats)
+    y = norm.normalize(x)
+    assert y[:, :3].abs().max() <= 1.0 + 1e-5, y.abs().max(0)
+    torch.testing.assert_close(stats["q01"][3], torch.quantile(x[:, 3], 0.01))
+    torch.testing.assert_close(norm.unnormalize(y), x, rtol=1e-4, atol=1e-4)
 
 
 def test_a_grouped_normalizer_names_what_is_missing_or_out_of_range():

@@ -10,15 +10,24 @@ _EPS = 1e-6
 
 
 def compute_stats(data: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Per-dimension mean, std and 1% / 99% quantiles of ``data`` ``[..., D]``."""
+    """Per-dimension mean, std and 1% / 99% quantiles of ``data`` ``[..., D]``.
+
+    A dim whose spread lies in its tails, not between its quantiles (``q99 - q01 < 2 std``, e.g.
+    one stage's idle wrist rotation, constant to 0.4 mrad in 98% of its chunk steps and 0.4 rad
+    off in the steps that cross into the next stage), takes its minimum and maximum instead: with
+    its quantile range its few other values would normalize to +-2000 (a Gaussian's 1-99% range
+    is 4.65 std, so ordinary dims keep their quantiles)."""
     flat = data.detach().reshape(-1, data.shape[-1]).float()
     if flat.shape[0] == 0:
         raise ValueError("cannot compute normalization statistics of an empty tensor.")
+    q01, q99 = torch.quantile(flat, 0.01, dim=0), torch.quantile(flat, 0.99, dim=0)
+    std = flat.std(0, unbiased=False)
+    degenerate = (q99 - q01) < 2.0 * std
     return {
         "mean": flat.mean(0),
-        "std": flat.std(0, unbiased=False),
-        "q01": torch.quantile(flat, 0.01, dim=0),
-        "q99": torch.quantile(flat, 0.99, dim=0),
+        "std": std,
+        "q01": torch.where(degenerate, flat.min(0).values, q01),
+        "q99": torch.where(degenerate, flat.max(0).values, q99),
     }
 
 
