@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Rate", "hierarchical_rates", "wilson_interval"]
+__all__ = ["Rate", "fisher_exact_p", "hierarchical_rates", "wilson_interval"]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -28,6 +28,26 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fisher_exact_p(successes_a: int, trials_a: int, successes_b: int, trials_b: int) -> float:
+    """Two-sided p-value of Fisher's exact test that two success rates are equal (the 2 x 2 table
+    of successes and failures of runs ``a`` and ``b``, treated as independent samples): the
+    probability, under the hypergeometric law of the table's margins, of every table at most as
+    likely as the observed one (scipy.stats.fisher_exact's rule, relative tolerance 1e-7)."""
+    for s, n, name in ((successes_a, trials_a, "a"), (successes_b, trials_b, "b")):
+        if n < 0 or not 0 <= s <= n:
+            raise ValueError(f"run {name}: need 0 <= successes <= trials, got {s} of {n}.")
+    total, successes = trials_a + trials_b, successes_a + successes_b
+    if total == 0:
+        return 1.0
+    lo, hi = max(0, successes - trials_b), min(successes, trials_a)
+
+    def prob(k: int) -> float:  # P(k of run a's trials succeed | the margins)
+        return math.comb(trials_a, k) * math.comb(trials_b, successes - k) / math.comb(total, successes)
+
+    observed = prob(successes_a)
+    return min(1.0, sum(p for p in map(prob, range(lo, hi + 1)) if p <= observed * (1 + 1e-7)))
 
 
 @dataclass(frozen=True)

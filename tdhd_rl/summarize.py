@@ -1,4 +1,4 @@
-"""Merge evaluation runs into the paper's tables: ``python -m tdhd_rl.summarize <dir> [--out table.md]``.
+"""Merge evaluation runs into the paper's tables: ``python -m tdhd_rl.summarize <dir> [--out table.md] [--plot sweep.png] [--pareto pareto.png]``.
 
 Finds every ``metrics.json`` under ``dir`` (a Hydra multirun folder, or any tree of evaluation
 outputs) and pools the runs of the same (env, checkpoint, strategy) — e.g. the seeds of a
@@ -8,7 +8,8 @@ sweep — by adding their successes and trials. Writes Markdown:
   ``pi0 + TDHD``), the per-stage rates, the total (SR_e2e) and the conditional rates;
 - **Table II** (ablation on execution strategies): Fixed s_max, Fixed s_best (the fixed
   horizon with the best SR_e2e, then the best stage rates, of those evaluated), TDHD and any
-  other strategy evaluated (a row per run, named by its class and config name), per stage;
+  other strategy evaluated (a row per run, named by its class and config name), per stage, with
+  SR_e2e and Fisher's exact p-value of its difference from s_best;
 - the full list of runs, with mean executed lengths.
 
 Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
@@ -24,9 +25,9 @@ from collections import defaultdict
 from pathlib import Path
 
 from tdhd_rl._io import atomic_path, write_text_atomic
-from tdhd_rl.metrics import Rate
+from tdhd_rl.metrics import Rate, fisher_exact_p
 
-__all__ = ["load_runs", "plot_sweep", "summarize"]
+__all__ = ["load_runs", "plot_pareto", "plot_sweep", "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -156,6 +157,16 @@ def _best_fixed(runs: list[dict], stages: list[str]) -> dict | None:
                                      -_fixed_s(r)))
 
 
+def _p_vs(run: dict, reference: dict | None, key: str = "e2e") -> str:
+    """Fisher's exact two-sided p-value of ``run``'s rate ``key`` against ``reference``'s."""
+    if reference is None or reference is run:
+        return "-"
+    a, b = run["rates"][key], reference["rates"][key]
+    if not a["trials"] or not b["trials"]:
+        return "-"
+    return f"{fisher_exact_p(a['successes'], a['trials'], b['successes'], b['trials']):.2g}"
+
+
 def summarize(root: str | Path) -> str:
     """Table I, Table II and the run list of the evaluations under ``root`` (Markdown)."""
     runs = load_runs(root)
@@ -173,21 +184,17 @@ def summarize(root: str | Path) -> str:
             ck = [r for r in env_runs if r["checkpoint"] == checkpoint]
             tdhd = [r for r in ck if _is_tdhd(r)]
             s_max = int(tdhd[0]["strategy_config"]["s_max"]) if tdhd else max((_fixed_s(r) or 0) for r in ck)
-            rows = []
-            # one row per latency model (the default first)
-            for r in [r for r in ck if _fixed_s(r) == s_max]:
-                rows.append([_label(r, f"Fixed s_max (s={s_max})"), *(_cell(r["rates"][s]) for s in stages)])
             best = _best_fixed(ck, stages)
-            if best is not None:
-                rows.append([_label(best, f"Fixed s_best (s={_fixed_s(best)})"), *(_cell(best["rates"][s]) for s in stages)])
-            rows += [[_label(r, f"TDHD ({r['strategy_name'] or 'tdhd'})"), *(_cell(r["rates"][s]) for s in stages)]
-                     for r in tdhd]
+            named = [(r, f"Fixed s_max (s={s_max})") for r in ck if _fixed_s(r) == s_max]  # one per latency model
+            named += [] if best is None else [(best, f"Fixed s_best (s={_fixed_s(best)})")]
+            named += [(r, f"TDHD ({r['strategy_name'] or 'tdhd'})") for r in tdhd]
             # the other strategies (agreement gate, denoising-spread gate, temporal ensembling), by kind
-            rows += [[_label(r, f"{_kind(r['strategy_config'])} ({r['strategy_name'] or r['strategy']})"),
-                      *(_cell(r["rates"][s]) for s in stages)]
-                     for r in ck if _fixed_s(r) is None and not _is_tdhd(r)]
+            named += [(r, f"{_kind(r['strategy_config'])} ({r['strategy_name'] or r['strategy']})")
+                      for r in ck if _fixed_s(r) is None and not _is_tdhd(r)]
+            rows = [[_label(r, name), *(_cell(r["rates"][s]) for s in [*stages, "e2e"]), _p_vs(r, best)]
+                    for r, name in named]
             out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}) (%)", ""]
-            out += _table(["method", *stages], rows) + [""]
+            out += _table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)"], rows) + [""]
         out += [f"### All runs{title}", ""]
         out += _table(["checkpoint", "strategy", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated",
                        "steps per episode", "chunks per episode"], [
@@ -242,15 +249,63 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
     return path
 
 
+def plot_pareto(root: str | Path, path: str | Path) -> Path:
+    """SR_e2e against policy calls per episode (chunks per episode, the cost of replanning), one
+    panel per (env, checkpoint): the fixed horizons as a line (labelled with s), TDHD and the other
+    strategies as points; Wilson 95% bars. Does an adaptive horizon reach the short horizons'
+    success at the long horizons' cost?"""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [r for r in load_runs(root) if r.get("replans_per_episode") is not None]
+    if not runs:
+        raise ValueError(f"{root}: no run records chunks per episode (replans_per_episode): re-run tdhd_rl.evaluate.")
+    panels = list(dict.fromkeys((r["env"], r["checkpoint"]) for r in runs))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), squeeze=False)
+
+    def bar(rate):
+        return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
+
+    for ax, (env, checkpoint) in zip(axes[0], panels):
+        ck = [r for r in runs if (r["env"], r["checkpoint"]) == (env, checkpoint)]
+        fixed = sorted((r for r in ck if _fixed_s(r) is not None and not r.get("latency")), key=_fixed_s)
+        if fixed:
+            xs, ys = [r["replans_per_episode"] for r in fixed], [100 * r["rates"]["e2e"]["value"] for r in fixed]
+            ax.plot(xs, ys, "-", color="C0", alpha=0.5)
+            for r, x, y in zip(fixed, xs, ys):
+                ax.errorbar([x], [y], yerr=bar(r["rates"]["e2e"]), marker="o", capsize=3, color="C0", ls="none")
+                ax.annotate(f"s={_fixed_s(r)}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+        for i, r in enumerate(r for r in ck if r not in fixed):
+            marker, color = ("*", "C3") if _is_tdhd(r) else ("D", f"C{(i % 7) + 1}")
+            ax.errorbar([r["replans_per_episode"]], [100 * r["rates"]["e2e"]["value"]], yerr=bar(r["rates"]["e2e"]),
+                        marker=marker, ms=11 if marker == "*" else 6, capsize=3, color=color, ls="none",
+                        label=_execution(r))
+        ax.set(title=f"{env} - {Path(checkpoint).name}", xlabel="policy calls per episode (chunks)",
+               ylabel="SR_e2e (%)", ylim=(-3, 103))
+        ax.plot([], [], "o-", color="C0", label="fixed s")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("root", type=Path)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None, help="PNG: success against the fixed horizon, with TDHD")
+    parser.add_argument("--pareto", type=Path, default=None, help="PNG: SR_e2e against policy calls per episode")
     args = parser.parse_args(argv)
     table = summarize(args.root)
     if args.plot is not None:
         plot_sweep(args.root, args.plot)
+    if args.pareto is not None:
+        plot_pareto(args.root, args.pareto)
     print(table)
     if args.out is not None:
         write_text_atomic(args.out, table)

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from tdhd_rl.metrics import hierarchical_rates, wilson_interval
+from tdhd_rl.metrics import fisher_exact_p, hierarchical_rates, wilson_interval
 from tests.test_policy import TOKENIZER
 
 STAGES = ("reach", "pick", "regrasp")
@@ -18,6 +18,18 @@ def test_wilson_interval_known_values():
     assert wilson_interval(0, 0) == (0.0, 1.0)
     with pytest.raises(ValueError, match="11 of 10"):
         wilson_interval(11, 10)
+
+
+def test_fisher_exact_p_known_values():
+    # the tea-tasting table [[3, 1], [1, 3]]: (16 + 16 + 1 + 1) / 70; scipy's example [[6, 2], [1, 4]]: 176 / 1716
+    assert fisher_exact_p(3, 4, 1, 4) == pytest.approx(34 / 70)
+    assert fisher_exact_p(6, 8, 1, 5) == pytest.approx(176 / 1716)
+    assert fisher_exact_p(1, 5, 6, 8) == pytest.approx(176 / 1716)  # symmetric in the runs
+    assert fisher_exact_p(50, 100, 50, 100) == pytest.approx(1.0)
+    assert fisher_exact_p(96, 100, 75, 100) < 1e-4 < fisher_exact_p(53, 100, 61, 100)
+    assert fisher_exact_p(0, 0, 0, 0) == 1.0
+    with pytest.raises(ValueError, match="run b: need 0 <= successes <= trials, got 5 of 4"):
+        fisher_exact_p(1, 2, 5, 4)
 
 
 def test_hierarchical_rates_follow_the_paper():
@@ -213,7 +225,7 @@ def test_each_env_contributes_its_quota(tiny_checkpoint, tmp_path):
     assert sorted(envs) == [0, 0, 0, 1, 1]
 
 
-def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/policy.pt", config=None):
+def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/policy.pt", config=None, replans=None):
     from tdhd_rl.metrics import Rate
 
     def rate(k, n):
@@ -226,6 +238,7 @@ def _metrics(root, strategy, successes, trials, name=None, checkpoint="runs/a/po
         "strategy": strategy, "strategy_name": name, "env": "needle", "policy": "pi0", "checkpoint": checkpoint,
         **({} if config is None else {"strategy_config": config}),
         "episodes": trials, "mean_exec_len": {"reach": 10.0, "pick": None},
+        **({} if replans is None else {"replans_per_episode": replans}),
         "rates": {"reach": rate(reach, trials), "pick": rate(pick, trials), "e2e": rate(pick, trials),
                   "pick|reach": rate(pick, reach)},
     }))
@@ -237,15 +250,15 @@ def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
     def fixed(s):
         return {"_target_": "tdhd_rl.transforms.FixedHorizon", "s": s, "num_samples": 1}
 
-    _metrics(tmp_path / "0", "FixedHorizon(s=5, num_samples=1)", (9, 4), 10, config=fixed(5))
-    _metrics(tmp_path / "1", "FixedHorizon(s=5, num_samples=1)", (10, 6), 10, config=fixed(5))  # a second seed: pooled
-    _metrics(tmp_path / "2", "FixedHorizon(s=25, num_samples=1)", (10, 8), 10)
+    _metrics(tmp_path / "0", "FixedHorizon(s=5, num_samples=1)", (9, 4), 10, config=fixed(5), replans=40.0)
+    _metrics(tmp_path / "1", "FixedHorizon(s=5, num_samples=1)", (10, 6), 10, config=fixed(5), replans=42.0)  # a second seed: pooled
+    _metrics(tmp_path / "2", "FixedHorizon(s=25, num_samples=1)", (10, 8), 10, replans=9.0)
     # a run without strategy_config in its metrics: the strategy comes from the run's Hydra config
     (tmp_path / "2" / ".hydra").mkdir()
     (tmp_path / "2" / ".hydra" / "config.yaml").write_text(
         "strategy:\n  _target_: tdhd_rl.transforms.FixedHorizon\n  s: 25\n  num_samples: 1\nepisodes: 10\n")
     _metrics(tmp_path / "3", "TDHDTransform(theta_abs=0.1, r_thresh=2.0, s_min=5, s_max=25, xi=1e-06, num_samples=2)",
-             (10, 9), 10, name="tdhd_pi0_needle",
+             (10, 9), 10, name="tdhd_pi0_needle", replans=15.0,
              config={"_target_": "tdhd_rl.transforms.TDHDTransform", "theta_abs": 0.1, "r_thresh": 2.0, "s_min": 5,
                      "s_max": 25, "xi": 1e-6, "num_samples": 2})
     runs = load_runs(tmp_path)
@@ -255,12 +268,17 @@ def test_summarize_pools_seeds_and_picks_s_best(tmp_path):
     table = summarize(tmp_path)
     assert "| pi0 + fixed s=5 | 95.0 [76-99] (n=20) | 50.0 [30-70] (n=20) |" in table
     assert "| Fixed s_max (s=25) |" in table and "| Fixed s_best (s=25) |" in table  # 8/10 beats 10/20
-    assert "| TDHD (tdhd_pi0_needle) | 100.0 [72-100] (n=10) | 90.0 [60-98] (n=10) |" in table
+    # Table II: SR_e2e and Fisher's exact p against s_best (TDHD 9/10 against s = 25's 8/10)
+    p = f"{fisher_exact_p(9, 10, 8, 10):.2g}"
+    assert "| TDHD (tdhd_pi0_needle) | 100.0 [72-100] (n=10) | 90.0 [60-98] (n=10) | 90.0 [60-98] (n=10) | " + p + " |" in table
+    assert "| Fixed s_best (s=25) | 100.0 [72-100] (n=10) | 80.0 [49-94] (n=10) | 80.0 [49-94] (n=10) | - |" in table
     from tdhd_rl.summarize import main
 
-    main([str(tmp_path), "--out", str(tmp_path / "t" / "tables.md"), "--plot", str(tmp_path / "t" / "sweep.png")])
+    main([str(tmp_path), "--out", str(tmp_path / "t" / "tables.md"), "--plot", str(tmp_path / "t" / "sweep.png"),
+          "--pareto", str(tmp_path / "t" / "pareto.png")])
     assert (tmp_path / "t" / "tables.md").read_text() == table
     assert (tmp_path / "t" / "sweep.png").stat().st_size > 5000
+    assert (tmp_path / "t" / "pareto.png").stat().st_size > 5000
     # neither in metrics.json nor beside it: the error names the file
     _metrics(tmp_path / "4", "FixedHorizon(s=7, num_samples=1)", (1, 1), 2)
     with pytest.raises(ValueError, match=r"4/metrics.json: no strategy_config"):
