@@ -220,6 +220,23 @@ def test_expert_solves_the_task(name):
         env.close()
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_needle_pick_expert_lifts_once_the_jaws_have_closed(seed):
+    """The grasp attaches when both jaws touch the wire, two to three steps into the closure; the
+    expert then holds still until the jaws have closed and only then lifts, so that a chunk that
+    times the closure a step or two off (open loop) still closes at the wire, not above it."""
+    env = make_env("needle_pick", privileged=True, seed=seed)
+    rollout = rollout_expert(env, env.max_steps)
+    action = rollout["action"].numpy()
+    jaw = rollout[keys.PRIVILEGED, "jaw_left"].numpy().mean(-1)  # measured before each action
+    closing = int(np.argmax(action[:, 6] < 0.2))
+    lifted = closing + int(np.argmax(action[closing:, 2] > action[closing, 2] + 0.0005))
+    assert lifted > closing, "the expert never lifted"
+    assert jaw[lifted] < 0.05, (closing, lifted, jaw[closing:lifted + 1].round(2))
+    assert bool(rollout["next", keys.SUCCESS, "pick"].any())
+    env.close()
+
+
 def test_suite_reports_stages_in_order():
     env = make_env("needle", privileged=True, seed=3)
     rollout = rollout_expert(env, env.max_steps)

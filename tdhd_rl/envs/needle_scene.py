@@ -153,6 +153,7 @@ class NeedleScene(PlatformScene):
             if not closing:
                 self.release(side)
             else:
+                self.grasps[side]["held_periods"] += 1
                 self._slip(side)
             return
         if not closing or not all(self.jaw_contacts(side)):
@@ -179,8 +180,13 @@ class NeedleScene(PlatformScene):
             c.setCollisionFilterPair(arm["body"], self.needle, jaw, -1, 0)
         self.grasps[side] = {
             "cid": cid, "rel_pos": np.array(rel_pos), "rel_quat": np.array(rel_quat),
-            "t": t, "misalignment": misalignment,
+            "t": t, "misalignment": misalignment, "held_periods": 0,
         }
+
+    def held_periods(self, side: str) -> int:
+        """Control periods ``side`` has held the needle since its grasp attached (0 when not holding)."""
+        g = self.grasps[side]
+        return 0 if g is None else int(g["held_periods"])
 
     def _closest_arc_parameter(self, world_point: np.ndarray) -> float:
         n_pos, n_quat = self.needle_pose()

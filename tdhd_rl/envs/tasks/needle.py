@@ -27,9 +27,13 @@ from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN, MAX_SPEED, action, a
 from tdhd_rl.envs.tasks.spec import REACH_TOLERANCE, TaskSpec
 from tdhd_rl.envs.tasks.suite import Suite
 
-__all__ = ["LIFT_CLEARANCE", "NEEDLE", "NEEDLE_TRACKED_LAYOUT", "NEEDLE_TASKS", "NeedleSuite", "expert_action", "needle_frame", "stage_success"]
+__all__ = ["GRASP_DWELL", "LIFT_CLEARANCE", "NEEDLE", "NEEDLE_TRACKED_LAYOUT", "NEEDLE_TASKS", "NeedleSuite", "expert_action", "needle_frame", "stage_success"]
 
 LIFT_CLEARANCE = 0.01  #: [m] needle midpoint above the phantom surface
+#: control periods the pick expert holds still after its grasp attaches (both jaws on the wire,
+#: two to three periods into the closure) before it lifts: the jaws close fully at the wire, and a
+#: learned chunk that times the closure a period or two off (open loop) still closes there
+GRASP_DWELL = 6
 
 #: ``("observation", "tracked")`` of the needle suite (``observation="state"``): what a needle
 #: tracker reports, three keypoints on the arc in the world frame [m]: its midpoint, its tip (arc
@@ -82,7 +86,9 @@ def expert_action(priv: dict, stage: str) -> np.ndarray:
     surface = float(priv["surface_z"][0])
     right = hold(priv, "right", jaw=JAW_OPEN)
     if stage in ("reach", "pick"):
-        if grasped_left and stage == "pick":
+        if grasped_left and stage == "pick" and float(priv["held_periods"][0]) < GRASP_DWELL:
+            left = hold(priv, "left", jaw=JAW_CLOSED)  # hold still while the jaws close on the wire
+        elif grasped_left and stage == "pick":
             tcp = priv["target_left_pos"]
             left = hold(priv, "left", toward(tcp, np.array([tcp[0], tcp[1], surface + 0.04]), speed), JAW_CLOSED)
         else:
@@ -160,6 +166,7 @@ class NeedleSuite(Suite):
         out["right_grasp_point"], out["right_grasp_tangent"] = scene.needle_point(t)
         out["needle_pos"], out["needle_quat"] = scene.needle_pose()
         out["midpoint"] = scene.needle_point(0.0)[0]
+        out["held_periods"] = np.array([scene.held_periods(side) for side in ("left", "right")], dtype=np.float32)
         return out
 
     def disturb_grasp(self, scene, side, rng, disturbances) -> None:
