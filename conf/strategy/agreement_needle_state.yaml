@@ -1,10 +1,10 @@
 # AgreementGate thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
 #   checkpoint=checkpoints/needle_state.pt data_dir=data/needle_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 17.33 steps.
+# on those chunks the rule picks a mean executed length of 15.87 steps.
 _target_: tdhd_rl.transforms.AgreementGate
-theta_abs: 0.0444128
-r_thresh: 2.01063
+theta_abs: 0.0379459
+r_thresh: 1.77683
 s_min: 5
 s_max: 25
 xi: 1.0e-06

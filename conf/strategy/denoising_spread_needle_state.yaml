@@ -1,10 +1,10 @@
 # DenoisingSpreadGate thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
 #   checkpoint=checkpoints/needle_state.pt data_dir=data/needle_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 16.65 steps.
+# on those chunks the rule picks a mean executed length of 16.12 steps.
 _target_: tdhd_rl.transforms.DenoisingSpreadGate
-theta_abs: 0.16992
-r_thresh: 1.41327
+theta_abs: 0.164099
+r_thresh: 1.38494
 s_min: 5
 s_max: 25
 xi: 1.0e-06

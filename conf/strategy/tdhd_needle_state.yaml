@@ -1,10 +1,10 @@
 # TDHDTransform thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
 #   checkpoint=checkpoints/needle_state.pt data_dir=data/needle_suite split=test
 #   observations=1024 quantile=0.95 seed=0
-# on those chunks the rule picks a mean executed length of 16.86 steps.
+# on those chunks the rule picks a mean executed length of 15.76 steps.
 _target_: tdhd_rl.transforms.TDHDTransform
-theta_abs: 0.035976
-r_thresh: 2.17284
+theta_abs: 0.0451012
+r_thresh: 1.99799
 s_min: 5
 s_max: 25
 xi: 1.0e-06
