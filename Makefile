@@ -41,7 +41,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
-	$(BIN)/python -m pip install --quiet -e ".[dev,hardware]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,hardware,cluster]"
 	touch $@
 
 test: $(STAMP)

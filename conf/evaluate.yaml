@@ -18,6 +18,10 @@ parallel: false             # ParallelEnv (processes) instead of SerialEnv, unde
 collector: single           # or multi_sync: MultiSyncCollector, one worker process per env
 chunks_per_batch: 8         # collector frames per env per batch
 seed: 1000                  # evaluation seeds, disjoint from the demonstrations' (0 .. 3000)
+split: evaluation           # evaluation: the reported trials; calibration: trials for choosing s_best
+                            # (summarize picks it there; conf/experiment/study_*: seed=5000)
+resume: true                # a finished run of the same cell in out_dir is kept, not re-run (a killed
+                            # sweep re-run skips its finished cells); another cell's run there is an error
 hold_steps: 1               # inference latency: the arm holds its last command this many control
                             # steps per replan (1 step = 33 ms >= the 18 ms K=2 chunk on 2 cores)
 latency: hold               # what the arm does during those steps: hold (its last command), or

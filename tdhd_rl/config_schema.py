@@ -39,6 +39,8 @@ from tdhd_rl.transforms.tdhd import DEFAULTS as TDHD_DEFAULTS
 __all__ = ["STRATEGY_BASES", "CalibrateConfig", "calibration_rule", "calibration_strategy", "check_device", "strategy_node", "CollectConfig", "TrackerConfig", "DeployConfig", "EvaluateConfig", "RTCConfig", "TrainConfig", "checked", "register"]
 
 COLLECTORS = ("single", "multi_sync")
+#: what an evaluation's seeds are for: the reported trials, or choosing s_best (summarize)
+SPLITS = ("evaluation", "calibration")
 LOGGERS = ("csv", "tensorboard")
 
 
@@ -125,6 +127,8 @@ class EvaluateConfig:
     collector: str = "single"
     chunks_per_batch: int = 8
     seed: int = 1000
+    split: str = "evaluation"  #: evaluation (the reported trials) or calibration (choosing s_best)
+    resume: bool = True  #: a finished run of the same cell in out_dir is kept, not re-run
     hold_steps: int = 1
     latency: str = "hold"  #: what the arm does during the hold_steps of inference: hold, or concurrent
     rtc: RTCConfig = field(default_factory=RTCConfig)
@@ -133,6 +137,9 @@ class EvaluateConfig:
     out_dir: str = "."
     video: VideoConfig = field(default_factory=VideoConfig)
     strategy_name: Optional[str] = None  #: the conf/strategy choice; the app sets it from Hydra's choices
+    #: the disturbances' name (the conf/disturbances choice and any env.disturbances override);
+    #: the app sets it, summarize labels conditions with it
+    disturbances_name: Optional[str] = None
 
     def __post_init__(self):
         if self.collector not in COLLECTORS:
@@ -143,6 +150,7 @@ class EvaluateConfig:
         from tdhd_rl.transforms.chunk_executor import LATENCIES
 
         _one_of("latency", self.latency, LATENCIES)
+        _one_of("split", self.split, SPLITS)
         if self.rtc.enabled and self.latency != "concurrent":
             raise ValueError(
                 f"rtc.enabled=true inpaints the next chunk against the actions the arm keeps executing while it is "

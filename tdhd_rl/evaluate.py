@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import csv
 import functools
+import hashlib
 import json
 import logging
 from pathlib import Path
@@ -33,7 +34,9 @@ from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.config_schema import EvaluateConfig, checked
 from tdhd_rl.envs import TASKS, make_env
-from tdhd_rl.metrics import hierarchical_rates
+from tdhd_rl.envs.platform import SceneConfig
+from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT
+from tdhd_rl.metrics import hierarchical_rates, switch_jerk
 from tdhd_rl.modules import load_policy
 from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
 from tdhd_rl.transforms import MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
@@ -105,9 +108,10 @@ def build(cfg: dict, policy):
 
 
 def stack_options(cfg: dict) -> dict:
-    """The execution stack's latency model and real-time chunking, from the config."""
+    """The execution stack's latency model and real-time chunking, from the config; the executor
+    keeps its per-step trace (what :class:`_Episode` reads)."""
     rtc = cfg.get("rtc") or {}
-    return {"hold_steps": cfg["hold_steps"], "latency": cfg.get("latency", "hold"),
+    return {"hold_steps": cfg["hold_steps"], "latency": cfg.get("latency", "hold"), "trace": True,  # per-step record: _Episode
             "rtc": RealTimeChunking(schedule=rtc.get("schedule", "exp"), max_guidance_weight=rtc.get("max_guidance_weight", 5.0))
             if rtc.get("enabled") else None}
 
@@ -141,11 +145,110 @@ def make_collector(cfg: dict, policy, strategy, makers):
     return Collector(env, policy, frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False, **devices)
 
 
+#: the action dims of each arm's TCP position target (ACTION_LAYOUT's "<arm>_pos"), [arms, 3]
+POSITION_DIMS = np.array([[start + i for i in range(3)] for start, (name, _) in zip(
+    np.cumsum([0] + [n for _, n in ACTION_LAYOUT[:-1]]), ACTION_LAYOUT) if name.endswith("_pos")])
+CONTROL_HZ = SceneConfig.control_hz  #: the suite envs' control rate (jerk in m/s^3, durations in s)
+
+
+class _Episode:
+    """One running episode of one env: its stage successes, chunks, and from the executor's
+    per-step trace the commanded positions, the chunk switches, the step at which each stage
+    first succeeded and the steps the safety layer clamped."""
+
+    def __init__(self, stages):
+        self.stages = stages
+        self.success = np.zeros(len(stages), bool)
+        self.steps = 0
+        self.chunks: list[dict] = []
+        self.positions: list[np.ndarray] = []
+        self.switches: list[tuple[int, int]] = []
+        self.first_success = {s: None for s in stages}
+        self.clamps: dict[str, int] = {}
+
+    def add(self, step, strategy, env: int) -> None:
+        nxt = step["next"]
+        self.success |= np.array([bool(nxt[keys.SUCCESS, s]) for s in self.stages])
+        n = int(nxt[keys.EXEC_STEPS])
+        lead = int(nxt.get(keys.EXEC_HELD, torch.zeros(())) + nxt.get(keys.EXEC_CARRIED, torch.zeros(())))
+        if self.chunks and n:  # from the previous chunk's last action to this one's first own action
+            self.switches.append((self.steps - 1, self.steps + lead))
+        trace = nxt[keys.EXEC_TRACE]
+        valid = trace["valid"].numpy()
+        if int(valid.sum()) != n:
+            raise RuntimeError(f"the executor's trace has {int(valid.sum())} valid steps for a chunk of {n}.")
+        self.positions.append(trace["action"].numpy()[valid][:, POSITION_DIMS])
+        for stage in self.stages:
+            hit = np.flatnonzero(trace[keys.SUCCESS, stage].numpy()[valid, 0])
+            if self.first_success[stage] is None and hit.size:
+                self.first_success[stage] = self.steps + int(hit[0])
+        if keys.SAFETY in trace.keys():
+            for flag, value in trace[keys.SAFETY].items():
+                self.clamps[flag] = self.clamps.get(flag, 0) + int(value.numpy()[valid].sum())
+        self.chunks.append({"env": env, "start_step": self.steps, "stage": self.stages[int(step[keys.STAGE])],
+                            "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": n,
+                            "statistic": nxt[strategy.exec_statistic_key].numpy()})
+        self.steps += n
+
+    def jerk(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~tdhd_rl.metrics.switch_jerk` of the episode's commanded TCP positions."""
+        if not self.positions:
+            return np.zeros(0), np.zeros(0)
+        return switch_jerk(np.concatenate(self.positions), self.switches, CONTROL_HZ)
+
+    def row(self, index: int, env: int, env_episode: int) -> dict:
+        """The episode's episodes.csv row."""
+        return {"episode": index, "env": env, "env_episode": env_episode,
+                **{s: bool(v) for s, v in zip(self.stages, self.success)},
+                "steps": self.steps, "chunks": len(self.chunks),
+                # the control step at which each stage's predicate first held (its contact event:
+                # the grasp, the lift, the handover, the cut), empty where it never did
+                **{f"{s}_step": ("" if v is None else v) for s, v in self.first_success.items()},
+                "clamped_steps": sum(self.clamps.values())}
+
+
+def run_cell(cfg: dict) -> dict:
+    """What a run's results depend on: the checkpoint (path and content), the env with its
+    disturbances, the strategy, the trials and their seeds, the latency model. Two runs of the
+    same cell give the same episodes (same machine and library versions)."""
+    digest = hashlib.sha256(Path(cfg["checkpoint"]).read_bytes()).hexdigest()
+    cell = {"checkpoint": str(cfg["checkpoint"]), "checkpoint_sha256": digest, "env": cfg["env"],
+            "strategy": cfg["strategy"], **{k: cfg.get(k) for k in ("episodes", "num_envs", "seed", "split",
+                                                                   "hold_steps", "latency", "rtc")}}
+    return json.loads(json.dumps(cell))  # as metrics.json stores it
+
+
+def finished(out_dir, cell: dict) -> dict | None:
+    """The metrics of a finished run of ``cell`` in ``out_dir``, or None where there is none.
+
+    Raises:
+        ValueError: ``out_dir`` holds a finished run of another cell (it is not overwritten)."""
+    path = Path(out_dir) / "metrics.json"
+    if not path.exists():
+        return None
+    metrics = json.loads(path.read_text())
+    if metrics.get("cell") == cell:
+        return metrics
+    old = metrics.get("cell") or {}
+    differ = sorted(k for k in {*cell, *old} if cell.get(k) != old.get(k))
+    raise ValueError(f"{path} is a finished run of another cell (it differs in {differ}): evaluate into another "
+                     f"out_dir, or set resume=false to overwrite it.")
+
+
 def evaluate(cfg, policy=None) -> dict:
     """Run ``cfg`` (an evaluate config); ``policy`` (optional): the module to evaluate instead of
     ``cfg.checkpoint``'s (anything the execution stack takes, e.g. scripts/stage_routed_eval.py's
-    router), whose ``config`` then stands for the checkpoint's."""
+    router), whose ``config`` then stands for the checkpoint's.
+
+    With ``resume`` (the default) a finished run of the same cell (:func:`run_cell`) in
+    ``out_dir`` is returned as it is: a killed sweep re-run skips the cells it had finished."""
     cfg = validate(cfg)
+    cell = run_cell(cfg)
+    if cfg.get("resume", True) and policy is None:
+        done = finished(cfg["out_dir"], cell)
+        if done is not None:
+            log.info("%s: this cell has finished, kept (resume=false re-runs it)", Path(cfg["out_dir"]) / "metrics.json")
+            return done
     torch.set_num_threads(int(cfg["threads"]))
     policy = (load_policy(cfg["checkpoint"]) if policy is None else policy).eval().to(cfg["device"])
     cfg = {**cfg, "policy_variant": policy.config.variant,
@@ -156,10 +259,9 @@ def evaluate(cfg, policy=None) -> dict:
     collector = make_collector(cfg, policy, strategy, makers)
     episodes, chunks = [], []
 
-    def fresh():
-        return {"success": np.zeros(len(stages), bool), "steps": 0, "chunks": []}
-
-    running = [fresh() for _ in range(n_envs)]
+    running = [_Episode(stages) for _ in range(n_envs)]
+    jerk = {"at_switch": [], "elsewhere": []}
+    clamps = []
     # each env contributes its first episodes up to a fixed quota: taking the first N episodes to
     # end, whichever env they come from, would over-represent short episodes
     quota = [cfg["episodes"] // n_envs + (1 if e < cfg["episodes"] % n_envs else 0) for e in range(n_envs)]
@@ -171,27 +273,28 @@ def evaluate(cfg, policy=None) -> dict:
             for t in range(batch.shape[1]):
                 for e in range(n_envs):
                     step, run = batch[e, t], running[e]
-                    nxt = step["next"]
-                    run["success"] |= np.array([bool(nxt[keys.SUCCESS, s]) for s in stages])
-                    run["chunks"].append({"env": e, "start_step": run["steps"], "stage": stages[int(step[keys.STAGE])],
-                                          "exec_len": int(nxt[keys.EXEC_REQUESTED]), "steps": int(nxt[keys.EXEC_STEPS]),
-                                          "statistic": nxt[strategy.exec_statistic_key].numpy()})
-                    run["steps"] += int(nxt[keys.EXEC_STEPS])
-                    if bool(nxt[keys.DONE]):
+                    run.add(step, strategy, e)
+                    if bool(step["next", keys.DONE]):
                         if done_per_env[e] < quota[e]:
                             done_per_env[e] += 1
                             index = len(episodes)
-                            chunks.extend({"episode": index, **c} for c in run["chunks"])
-                            episodes.append({"episode": index, "env": e, "env_episode": done_per_env[e] - 1,
-                                             **{s: bool(v) for s, v in zip(stages, run["success"])},
-                                             "steps": run["steps"], "chunks": len(run["chunks"])})
+                            chunks.extend({"episode": index, **c} for c in run.chunks)
+                            episodes.append(run.row(index, e, done_per_env[e] - 1))
+                            at_switch, elsewhere = run.jerk()
+                            jerk["at_switch"].append(at_switch)
+                            jerk["elsewhere"].append(elsewhere)
+                            clamps.append(run.clamps)
                             bar.update()
-                        running[e] = fresh()
+                        running[e] = _Episode(stages)
             if len(episodes) >= cfg["episodes"]:
                 break
     bar.close()
     shutdown(collector)
-    return report(cfg, strategy, stages, episodes, chunks)
+    costs = {"jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
+                      for k, v in jerk.items()},
+             "clamped_steps_per_episode": {f: float(np.mean([c.get(f, 0) for c in clamps]))
+                                           for f in dict.fromkeys(f for c in clamps for f in c)}}
+    return report({**cfg, "cell": cell}, strategy, stages, episodes, chunks, costs)
 
 
 def shutdown(collector) -> None:
@@ -245,7 +348,7 @@ def chunk_row(chunk: dict, statistic: str) -> dict:
     return row
 
 
-def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]) -> dict:
+def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict], costs: dict | None = None) -> dict:
     out = Path(cfg["out_dir"])
     out.mkdir(parents=True, exist_ok=True)
     name = strategy.statistic_name  # the strategy's per-step statistic: divergence, spread, ...
@@ -267,6 +370,11 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "policy": cfg.get("policy_variant"),
         "observation": cfg.get("observation"),  # the env's observation mode
         "checkpoint": str(cfg["checkpoint"]),
+        "seed": cfg.get("seed"),
+        "split": cfg.get("split", "evaluation"),  # evaluation: reported trials; calibration: for choosing s_best
+        "disturbances": (cfg["env"].get("disturbances") or {}),
+        "disturbances_name": cfg.get("disturbances_name"),  # conf/disturbances choice and overrides
+        "cell": cfg.get("cell"),  # what resume compares (run_cell)
         # the latency model (what the arm does during the hold_steps of inference) and real-time chunking
         "hold_steps": cfg.get("hold_steps"),
         "latency": cfg.get("latency", "hold"),
@@ -279,7 +387,12 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "truncated_fraction": {s: (float(np.mean([n < longest for n in v])) if v and longest else None)
                                for s, v in exec_by_stage.items()},
         "mean_steps": float(np.mean([ep["steps"] for ep in episodes])) if episodes else None,
+        "mean_duration_s": float(np.mean([ep["steps"] for ep in episodes])) / CONTROL_HZ if episodes else None,
         "replans_per_episode": float(np.mean([ep["chunks"] for ep in episodes])) if episodes else None,
+        # the commanded TCP positions' jerk [m/s^3] in the four-step windows that overlap a
+        # chunk switch (holds and carried steps included) and in the others (metrics.switch_jerk);
+        # the steps the safety layer clamped per episode, per flag
+        **(costs or {}),
         # the recorded episodes of env 0 (MultiViewVideo), with their outcome
         "videos": {f"videos/env0_episode{ep['env_episode']}.gif": {s: ep[s] for s in stages}
                    for ep in episodes if ep["env"] == 0 and (out / "videos" / f"env0_episode{ep['env_episode']}.gif").exists()},
@@ -299,11 +412,21 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
     return metrics
 
 
+def disturbances_name(choice: str | None, overrides) -> str:
+    """A run's disturbances by name: the conf/disturbances choice (``eval``), with the
+    ``env.disturbances.*`` overrides on top (``eval + env.disturbances.needle_slip=0.04``);
+    ``none`` where there are neither (the env's own, all off)."""
+    extra = [o.lstrip("+") for o in overrides if o.lstrip("+~").startswith("env.disturbances.")]
+    return " + ".join(([choice] if choice else []) + extra) or "none"
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    cfg.strategy_name = HydraConfig.get().runtime.choices.get("strategy")
+    hydra_cfg = HydraConfig.get()
+    cfg.strategy_name = hydra_cfg.runtime.choices.get("strategy")
+    cfg.disturbances_name = disturbances_name(hydra_cfg.runtime.choices.get("disturbances"), hydra_cfg.overrides.task)
     metrics = evaluate(cfg)
     for k, r in metrics["rates"].items():
         lo, hi = r["ci95"]

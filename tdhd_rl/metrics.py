@@ -6,6 +6,9 @@ With stage successes ``S_1 .. S_n`` per trial (in order; e.g. reach, pick, regra
 - ``SR_e2e = P(S_1 and ... and S_n)``;
 - conditional rates ``P(S_k | S_1 and ... and S_{k-1})`` for ``k >= 2`` (the paper's
   ``SR_Pick|Reach`` and ``SR_Regrasp|Reach&Pick``).
+
+And what execution costs beside success: :func:`switch_jerk`, the jerk of the commanded
+positions where one chunk hands over to the next against elsewhere.
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Rate", "fisher_exact_p", "hierarchical_rates", "wilson_interval"]
+__all__ = ["Rate", "fisher_exact_p", "hierarchical_rates", "switch_jerk", "wilson_interval"]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -81,3 +84,37 @@ def hierarchical_rates(success: np.ndarray, stages: tuple[str, ...]) -> dict[str
         given = reached[:, k - 1]
         out[f"{stages[k]}|{'&'.join(stages[:k])}"] = Rate(int(reached[given, k].sum()), int(given.sum()))
     return out
+
+
+def switch_jerk(positions: np.ndarray, switches: list[tuple[int, int]], hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jerk magnitudes of one episode's commanded positions, at chunk switches and elsewhere.
+
+    Args:
+        positions: ``[T, P, 3]`` the position targets sent at each control step (``P`` points,
+            e.g. both arms' TCPs), in m.
+        switches: per chunk after the first, the steps ``(first, last)`` from the last action
+            of the previous chunk to the first action of the new one (the held or carried
+            steps of inference between them included).
+        hz: the control rate.
+
+    Returns:
+        ``(at_switch, elsewhere)``: ``|Δ³ x| hz³`` [m/s³] (the largest over the ``P`` points)
+        of every window of four consecutive steps, split by whether the window overlaps a
+        switch's steps. Episodes shorter than four steps give two empty arrays.
+    """
+    positions = np.asarray(positions, dtype=float)
+    if positions.ndim != 3 or positions.shape[-1] != 3:
+        raise ValueError(f"positions must be [T, points, 3], got {positions.shape}.")
+    if not hz > 0:
+        raise ValueError(f"hz must be > 0, got {hz}.")
+    steps = positions.shape[0]
+    if steps < 4:
+        return np.zeros(0), np.zeros(0)
+    third = positions[3:] - 3 * positions[2:-1] + 3 * positions[1:-2] - positions[:-3]  # window t .. t + 3
+    jerk = np.linalg.norm(third, axis=-1).max(-1) * hz ** 3
+    touches = np.zeros(steps - 3, bool)
+    for first, last in switches:
+        if not 0 <= first <= last:
+            raise ValueError(f"a switch must be 0 <= first <= last, got ({first}, {last}).")
+        touches[max(0, first - 3):max(0, min(last + 1, steps - 3))] = True
+    return jerk[touches], jerk[~touches]

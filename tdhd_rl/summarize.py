@@ -1,15 +1,22 @@
-"""Merge evaluation runs into the paper's tables: ``python -m tdhd_rl.summarize <dir> [--out table.md] [--plot sweep.png] [--pareto pareto.png]``.
+"""Merge evaluation runs into the paper's tables: ``python -m tdhd_rl.summarize <dir> [<dir> ...] [--out table.md] [--plot sweep.png] [--pareto pareto.png]``.
 
-Finds every ``metrics.json`` under ``dir`` (a Hydra multirun folder, or any tree of evaluation
-outputs) and pools the runs of the same (env, checkpoint, strategy) — e.g. the seeds of a
-sweep — by adding their successes and trials. Writes Markdown:
+Finds every ``metrics.json`` under the folders (Hydra multirun folders, any tree of evaluation
+outputs, several machines' output folders) and pools the runs of the same cell (env,
+checkpoint, strategy, latency model, disturbances, split) — e.g. the seeds of a sweep — by
+adding their successes and trials. Writes Markdown:
 
 - **Table I** (methods x stages): a row per policy and execution (``pi0 + fixed s=25``,
   ``pi0 + TDHD``), the per-stage rates, the total (SR_e2e) and the conditional rates;
-- **Table II** (ablation on execution strategies): Fixed s_max, Fixed s_best (the fixed
-  horizon with the best SR_e2e, then the best stage rates, of those evaluated), TDHD and any
-  other strategy evaluated (a row per run, named by its class and config name), per stage, with
-  SR_e2e and Fisher's exact p-value of its difference from s_best;
+- **Table II** (ablation on execution strategies), one per checkpoint and condition (latency
+  model and delay, disturbances): Fixed s_max, Fixed s_best, TDHD and any other strategy
+  evaluated (a row per run, named by its class and config name), per stage, with SR_e2e,
+  Fisher's exact p-value of its difference from s_best, and what the execution cost: policy
+  calls (chunks) per episode, episode duration, the jerk of the commanded positions at chunk
+  switches, the steps the safety layer clamped. s_best is the fixed horizon with the best
+  SR_e2e (then the best stage rates) on the *calibration* runs of that checkpoint and condition
+  (``split=calibration``: other seeds) where there are any, reported on the evaluation trials,
+  with the best on the evaluation trials themselves (the paper's choice) beside it, labelled;
+  without calibration runs, the best on the evaluation trials;
 - the full list of runs, with mean executed lengths.
 
 Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
@@ -75,8 +82,26 @@ def _latency(metrics: dict) -> str:
     return f"{latency} d={metrics.get('hold_steps')} + RTC" + (f" ({', '.join(extra)})" if extra else "")
 
 
+def _disturbances(metrics: dict) -> str:
+    """A run's disturbances by name ("" for none: evaluate's default): the ``disturbances_name``
+    evaluate records (``eval``, ``none + env.disturbances.needle_slip=0.04``), or, for runs
+    before it, "disturbed" where any disturbance was on."""
+    name = metrics.get("disturbances_name")
+    if name is not None:
+        return "" if name == "none" else f"disturbances {name}"
+    values = {k: v for k, v in (metrics.get("disturbances") or {}).items() if k != "slip_angle"}
+    return "disturbed" if any(values.values()) else ""
+
+
+def _condition(run: dict) -> str:
+    """The conditions a run ran under beside its strategy, without real-time chunking (which
+    is part of the execution): ``"hold d=3, disturbances eval"``; "" for evaluate's defaults."""
+    return ", ".join(x for x in (run.get("delay", ""), run.get("disturbances", "")) if x)
+
+
 def _label(run: dict, name: str) -> str:
-    return f"{name}, {run['latency']}" if run.get("latency") else name
+    extra = ", ".join(x for x in (run.get("latency", ""), run.get("disturbances", "")) if x)
+    return f"{name}, {extra}" if extra else name
 
 
 def _kind(config: dict) -> str:
@@ -93,18 +118,25 @@ def _is_tdhd(run: dict) -> bool:
     return _kind(run["strategy_config"]) == "TDHDTransform"
 
 
-def load_runs(root: str | Path) -> list[dict]:
-    """The runs under ``root``, pooled per (env, checkpoint, strategy), in a stable order."""
-    paths = sorted(Path(root).rglob("metrics.json"))
+def _roots(root) -> list[Path]:
+    return [Path(r) for r in ([root] if isinstance(root, (str, Path)) else root)]
+
+
+def load_runs(root: str | Path | list) -> list[dict]:
+    """The runs under ``root`` (a folder, or several: e.g. the output folders of several
+    machines), pooled per (env, checkpoint, strategy, latency model, disturbances, split), in a
+    stable order."""
+    paths = sorted(p for r in _roots(root) for p in r.rglob("metrics.json"))
     if not paths:
-        raise FileNotFoundError(f"no metrics.json under {root}.")
+        raise FileNotFoundError(f"no metrics.json under {', '.join(map(str, _roots(root)))}.")
     groups = defaultdict(list)
     for path in paths:
         m = json.loads(path.read_text())
         m["strategy_config"] = _strategy_config(path, m)
-        groups[(m.get("env", ""), m["checkpoint"], m["strategy"], _latency(m))].append(m)
+        groups[(m.get("env", ""), m["checkpoint"], m["strategy"], _latency(m), _disturbances(m),
+                m.get("split") or "evaluation")].append(m)
     runs = []
-    for (env, checkpoint, strategy, latency), ms in groups.items():
+    for (env, checkpoint, strategy, latency, disturbances, split), ms in groups.items():
         rates = {}
         for name in dict.fromkeys(k for m in ms for k in m["rates"]):
             rate = Rate(sum(m["rates"][name]["successes"] for m in ms if name in m["rates"]),
@@ -120,6 +152,8 @@ def load_runs(root: str | Path) -> list[dict]:
                     cut[stage].append(v)
         runs.append({
             "env": env, "checkpoint": checkpoint, "strategy": strategy, "latency": latency, "runs": len(ms),
+            "delay": _latency({**ms[0], "rtc": {"enabled": False}}), "rtc": bool((ms[0].get("rtc") or {}).get("enabled")),
+            "disturbances": disturbances, "split": split,
             "strategy_config": ms[0]["strategy_config"],
             "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
             "strategy_name": ms[0].get("strategy_name"),
@@ -129,6 +163,12 @@ def load_runs(root: str | Path) -> list[dict]:
             # task time (env steps per episode, holds and carried steps included) and replans, pooled by episodes
             "mean_steps": _pooled(ms, "mean_steps"),
             "replans_per_episode": _pooled(ms, "replans_per_episode"),
+            "mean_duration_s": _pooled(ms, "mean_duration_s"),
+            # the jerk at chunk switches and elsewhere, the steps clamped by the safety layer (all flags)
+            "jerk_at_switch": _pooled([{**m, "j": (m.get("jerk") or {}).get("at_switch")} for m in ms], "j"),
+            "jerk_elsewhere": _pooled([{**m, "j": (m.get("jerk") or {}).get("elsewhere")} for m in ms], "j"),
+            "clamped_steps": _pooled([{**m, "c": sum(m["clamped_steps_per_episode"].values())}
+                                      for m in ms if m.get("clamped_steps_per_episode") is not None], "c"),
         })
     return runs
 
@@ -149,7 +189,9 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _best_fixed(runs: list[dict], stages: list[str]) -> dict | None:
-    fixed = [r for r in runs if _fixed_s(r) is not None]
+    """The fixed horizon (without real-time chunking) with the best SR_e2e, then the best stage
+    rates, then the shortest s."""
+    fixed = [r for r in runs if _fixed_s(r) is not None and not r.get("rtc")]
     if not fixed:
         return None
     return max(fixed, key=lambda r: (r["rates"].get("e2e", {}).get("value", 0.0),
@@ -167,13 +209,54 @@ def _p_vs(run: dict, reference: dict | None, key: str = "e2e") -> str:
     return f"{fisher_exact_p(a['successes'], a['trials'], b['successes'], b['trials']):.2g}"
 
 
-def summarize(root: str | Path) -> str:
-    """Table I, Table II and the run list of the evaluations under ``root`` (Markdown)."""
-    runs = load_runs(root)
+def _number(value, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def _table_two(ck: list[dict], calibration: list[dict], stages: list[str]) -> list[list[str]]:
+    """Table II's rows for one checkpoint under one condition: Fixed s_max, Fixed s_best, TDHD,
+    the other strategies, each with SR_e2e's p against s_best and the costs of execution.
+
+    s_best is chosen on the ``calibration`` runs (the same checkpoint and condition on other
+    seeds) where there are any, and reported on ``ck``'s trials; the best fixed horizon on
+    ``ck``'s own trials (the paper's choice) is shown beside it, labelled."""
+    tdhd = [r for r in ck if _is_tdhd(r)]
+    s_max = int(tdhd[0]["strategy_config"]["s_max"]) if tdhd else max((_fixed_s(r) or 0) for r in ck)
+    on_trials = _best_fixed(ck, stages)
+    chosen = _best_fixed(calibration, stages)
+    best = on_trials
+    named = [(r, f"Fixed s_max (s={s_max})") for r in ck if _fixed_s(r) == s_max and not r.get("rtc")]
+    if chosen is not None:
+        best = next((r for r in ck if _fixed_s(r) == _fixed_s(chosen) and not r.get("rtc")), None)
+        if best is not None:
+            named.append((best, f"Fixed s_best (s={_fixed_s(best)}, chosen on the calibration seeds)"))
+        if on_trials is not None:
+            named.append((on_trials, f"Fixed s_best on these trials (s={_fixed_s(on_trials)}, the paper's choice)"))
+    elif on_trials is not None:
+        named.append((on_trials, f"Fixed s_best (s={_fixed_s(on_trials)})"))
+    rtc = [r for r in ck if r.get("rtc")]
+    named += [(r, f"TDHD ({r['strategy_name'] or 'tdhd'})") for r in tdhd if r not in rtc]
+    # the other strategies (agreement gate, denoising-spread gate, temporal ensembling), by kind
+    named += [(r, f"{_kind(r['strategy_config'])} ({r['strategy_name'] or r['strategy']})")
+              for r in ck if _fixed_s(r) is None and not _is_tdhd(r) and r not in rtc]
+    named += [(r, f"{_execution({**r, 'latency': '', 'disturbances': ''})} + RTC") for r in rtc]
+    return [[name, *(_cell(r["rates"][s]) for s in [*stages, "e2e"]), _p_vs(r, best),
+             _number(r.get("replans_per_episode"), ".1f"), _number(r.get("mean_duration_s"), ".1f"),
+             _number(r.get("jerk_at_switch"), ".0f"), _number(r.get("clamped_steps"), ".0f")]
+            for r, name in named]
+
+
+def summarize(root: str | Path | list) -> str:
+    """Table I, Table II and the run list of the evaluations under ``root`` (a folder or several;
+    Markdown). Table I and II report the evaluation runs; Table II is one table per checkpoint
+    and condition (latency model, disturbances), its s_best chosen on the calibration runs of
+    that checkpoint and condition where there are any."""
+    everything = load_runs(root)
+    runs = [r for r in everything if r["split"] == "evaluation"]
     out = []
-    for env in dict.fromkeys(r["env"] for r in runs):
+    for env in dict.fromkeys(r["env"] for r in everything):
         env_runs = [r for r in runs if r["env"] == env]
-        stages, conditional = _stage_names(env_runs)
+        stages, conditional = _stage_names([r for r in everything if r["env"] == env])
         title = f" ({env})" if env else ""
         out += [f"### Table I{title}: success rate per method (%)", ""]
         out += _table(["method", *stages, "total (SR_e2e)", *(f"SR({c})" for c in conditional)], [
@@ -181,28 +264,25 @@ def summarize(root: str | Path) -> str:
             for r in env_runs
         ]) + [""]
         for checkpoint in dict.fromkeys(r["checkpoint"] for r in env_runs):
-            ck = [r for r in env_runs if r["checkpoint"] == checkpoint]
-            tdhd = [r for r in ck if _is_tdhd(r)]
-            s_max = int(tdhd[0]["strategy_config"]["s_max"]) if tdhd else max((_fixed_s(r) or 0) for r in ck)
-            best = _best_fixed(ck, stages)
-            named = [(r, f"Fixed s_max (s={s_max})") for r in ck if _fixed_s(r) == s_max]  # one per latency model
-            named += [] if best is None else [(best, f"Fixed s_best (s={_fixed_s(best)})")]
-            named += [(r, f"TDHD ({r['strategy_name'] or 'tdhd'})") for r in tdhd]
-            # the other strategies (agreement gate, denoising-spread gate, temporal ensembling), by kind
-            named += [(r, f"{_kind(r['strategy_config'])} ({r['strategy_name'] or r['strategy']})")
-                      for r in ck if _fixed_s(r) is None and not _is_tdhd(r)]
-            rows = [[_label(r, name), *(_cell(r["rates"][s]) for s in [*stages, "e2e"]), _p_vs(r, best)]
-                    for r, name in named]
-            out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}) (%)", ""]
-            out += _table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)"], rows) + [""]
+            for condition in dict.fromkeys(_condition(r) for r in env_runs if r["checkpoint"] == checkpoint):
+                ck = [r for r in env_runs if r["checkpoint"] == checkpoint and _condition(r) == condition]
+                calibration = [r for r in everything if r["split"] == "calibration" and r["env"] == env
+                               and r["checkpoint"] == checkpoint and _condition(r) == condition]
+                where = f", {condition}" if condition else ""
+                out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}){where} (%)", ""]
+                out += _table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)", "chunks per episode",
+                               "duration (s)", "jerk at switches (m/s^3)", "clamped steps"],
+                              _table_two(ck, calibration, stages)) + [""]
         out += [f"### All runs{title}", ""]
-        out += _table(["checkpoint", "strategy", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated",
-                       "steps per episode", "chunks per episode"], [
-            [r["checkpoint"], _label(r, r["strategy"]), str(r["runs"]), str(r["episodes"]), _cell(r["rates"]["e2e"]),
+        out += _table(["checkpoint", "strategy", "split", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated",
+                       "steps per episode", "chunks per episode", "jerk at switches / elsewhere (m/s^3)"], [
+            [r["checkpoint"], _label(r, r["strategy"]), r["split"], str(r["runs"]), str(r["episodes"]), _cell(r["rates"]["e2e"]),
              ", ".join(f"{s} {v:.1f}" for s, v in r["mean_exec_len"].items()),
              ", ".join(f"{s} {100 * v:.0f}%" for s, v in r["truncated_fraction"].items()),
              "-" if r.get("mean_steps") is None else f"{r['mean_steps']:.0f}",
-             "-" if r.get("replans_per_episode") is None else f"{r['replans_per_episode']:.1f}"] for r in env_runs
+             "-" if r.get("replans_per_episode") is None else f"{r['replans_per_episode']:.1f}",
+             f"{_number(r.get('jerk_at_switch'), '.0f')} / {_number(r.get('jerk_elsewhere'), '.0f')}"]
+            for r in everything if r["env"] == env
         ]) + [""]
     return "\n".join(out)
 
@@ -251,7 +331,7 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
 
 def plot_pareto(root: str | Path, path: str | Path) -> Path:
     """SR_e2e against policy calls per episode (chunks per episode, the cost of replanning), one
-    panel per (env, checkpoint): the fixed horizons as a line (labelled with s), TDHD and the other
+    panel per (env, checkpoint, condition), evaluation runs only: the fixed horizons as a line (labelled with s), TDHD and the other
     strategies as points; Wilson 95% bars. Does an adaptive horizon reach the short horizons'
     success at the long horizons' cost?"""
     import matplotlib
@@ -259,18 +339,18 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [r for r in load_runs(root) if r.get("replans_per_episode") is not None]
+    runs = [r for r in load_runs(root) if r.get("replans_per_episode") is not None and r["split"] == "evaluation"]
     if not runs:
-        raise ValueError(f"{root}: no run records chunks per episode (replans_per_episode): re-run tdhd_rl.evaluate.")
-    panels = list(dict.fromkeys((r["env"], r["checkpoint"]) for r in runs))
+        raise ValueError(f"{root}: no evaluation run records chunks per episode (replans_per_episode): re-run tdhd_rl.evaluate.")
+    panels = list(dict.fromkeys((r["env"], r["checkpoint"], _condition(r)) for r in runs))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), squeeze=False)
 
     def bar(rate):
         return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
 
-    for ax, (env, checkpoint) in zip(axes[0], panels):
-        ck = [r for r in runs if (r["env"], r["checkpoint"]) == (env, checkpoint)]
-        fixed = sorted((r for r in ck if _fixed_s(r) is not None and not r.get("latency")), key=_fixed_s)
+    for ax, (env, checkpoint, condition) in zip(axes[0], panels):
+        ck = [r for r in runs if (r["env"], r["checkpoint"], _condition(r)) == (env, checkpoint, condition)]
+        fixed = sorted((r for r in ck if _fixed_s(r) is not None and not r.get("rtc")), key=_fixed_s)
         if fixed:
             xs, ys = [r["replans_per_episode"] for r in fixed], [100 * r["rates"]["e2e"]["value"] for r in fixed]
             ax.plot(xs, ys, "-", color="C0", alpha=0.5)
@@ -281,8 +361,9 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
             marker, color = ("*", "C3") if _is_tdhd(r) else ("D", f"C{(i % 7) + 1}")
             ax.errorbar([r["replans_per_episode"]], [100 * r["rates"]["e2e"]["value"]], yerr=bar(r["rates"]["e2e"]),
                         marker=marker, ms=11 if marker == "*" else 6, capsize=3, color=color, ls="none",
-                        label=_execution(r))
-        ax.set(title=f"{env} - {Path(checkpoint).name}", xlabel="policy calls per episode (chunks)",
+                        label=_execution({**r, "latency": "RTC" if r.get("rtc") else "", "disturbances": ""}))
+        ax.set(title=f"{env} - {Path(checkpoint).name}" + (f"\n{condition}" if condition else ""),
+               xlabel="policy calls per episode (chunks)",
                ylabel="SR_e2e (%)", ylim=(-3, 103))
         ax.plot([], [], "o-", color="C0", label="fixed s")
         ax.legend(fontsize=7)
@@ -296,7 +377,7 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("root", type=Path)
+    parser.add_argument("root", type=Path, nargs="+", help="folders of evaluation runs (several machines' are merged)")
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None, help="PNG: success against the fixed horizon, with TDHD")
     parser.add_argument("--pareto", type=Path, default=None, help="PNG: SR_e2e against policy calls per episode")

@@ -28,7 +28,8 @@ class ChunkExecutor(Transform):
 
     - an env stops early on its own done (later actions of its chunk are dropped);
     - rewards are summed over the executed steps; every success entry (``("success", <stage>)``
-      by default, any boolean leaf under ``"success"``) is OR-ed over them;
+      by default, any boolean leaf under ``"success"``) and every safety flag (``("safety",
+      <flag>)``: a chunk reports a clamp when any of its steps was clamped) is OR-ed over them;
     - ``("exec", "steps")`` reports how many actions each env actually executed;
     - with ``trace=True``, ``("exec", "trace", ...)`` ``[*B, H, ...]`` keeps the per-step
       action, reward, success entries and a ``valid`` mask, for evaluation;
@@ -70,8 +71,9 @@ class ChunkExecutor(Transform):
             ``("exec", "next_carry")`` (what :class:`~tdhd_rl.transforms.RealTimeChunking`
             reads).
         trace (bool): keep the per-step trace. Defaults to False.
-        success_keys (list of NestedKey, optional): success entries to OR over the executed
-            steps. Defaults to every boolean observation leaf under ``"success"``.
+        success_keys (list of NestedKey, optional): boolean entries to OR over the executed
+            steps (and to trace). Defaults to every boolean observation leaf under ``"success"``
+            and ``"safety"``.
         action_key, chunk_key, exec_len_key: the keys (:mod:`tdhd_rl.keys`).
 
     Examples:
@@ -138,7 +140,7 @@ class ChunkExecutor(Transform):
             found = []
             for key in spec.keys(True, True):
                 path = (key,) if isinstance(key, str) else key
-                if path[0] == keys.SUCCESS and spec[key].dtype == torch.bool:
+                if path[0] in (keys.SUCCESS, keys.SAFETY) and spec[key].dtype == torch.bool:
                     found.append(key)
             self._success_keys = found
         return self._success_keys

@@ -1,0 +1,3 @@
+# @package env.disturbances
+# No disturbances (the env's own settings, all off): `+disturbances=none`, the study's baseline
+# condition beside `+disturbances=eval`.

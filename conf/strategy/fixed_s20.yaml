@@ -1,0 +1,7 @@
+# Fixed horizon s = 20: a fixed-horizon cell the study's sweeps name with the other strategies
+# (strategy=fixed_s5,...,tdhd_needle_state; conf/experiment/study_needle.yaml)
+defaults:
+  - base_fixed
+  - _self_
+
+s: 20

@@ -1,0 +1,238 @@
+"""The study's report: ``python -m tdhd_rl.study <dir> [<dir> ...] --out-dir <dir> [--level needle_slip]``.
+
+Reads the evaluation runs of the study's cells (``conf/experiment/study_*.yaml``: one folder
+per cell, from one machine or several) and writes into ``--out-dir``:
+
+- ``tables.md``: :func:`tdhd_rl.summarize.summarize`'s Table I and one Table II per
+  checkpoint and condition (s_best chosen on the calibration seeds, reported on the
+  evaluation seeds; the paper's choice on the reported trials beside it);
+- ``pareto.png``: SR_e2e against policy calls per episode, a panel per condition
+  (:func:`tdhd_rl.summarize.plot_pareto`);
+- ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent), a panel per
+  disturbance setting, a line per strategy;
+- ``level.png`` (with ``--level <disturbance>``): SR_e2e against that disturbance's level;
+- ``events.png``: TDHD's executed length and divergence around each stage's contact event
+  (the control step at which the stage's predicate first held: the grasp, the lift, the
+  handover, the cut), from the episodes of the TDHD runs.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from tdhd_rl._io import atomic_path, write_text_atomic
+from tdhd_rl.summarize import _disturbances, _execution, _kind, _latency, _roots, load_runs, plot_pareto, summarize
+
+__all__ = ["event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
+
+DELAYS = ("hold d=0", "", "hold d=3", "concurrent d=3")  #: the delay labels in plotting order ("": d=1 hold)
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _bar(rate: dict) -> list[list[float]]:
+    return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
+
+
+def _strategy_line(run: dict) -> str:
+    """A run's line in the condition plots: its execution without the condition."""
+    return _execution({**run, "latency": "RTC" if run.get("rtc") else "", "disturbances": ""}).replace(", RTC", " + RTC")
+
+
+def _figure(n: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(1, n, figsize=(5.5 * n, 3.8), squeeze=False)
+
+
+def plot_delay(runs: list[dict], path: str | Path) -> Path:
+    """SR_e2e against the inference delay, one panel per (env, disturbances), one line per
+    strategy (s_best from the calibration runs where there are any is drawn as the fixed
+    horizon it chose); Wilson 95% bars."""
+    evaluation = [r for r in runs if r["split"] == "evaluation"]
+    panels = list(dict.fromkeys((r["env"], r["disturbances"]) for r in evaluation))
+    if not panels:
+        raise ValueError("no evaluation runs to plot.")
+    fig, axes = _figure(len(panels))
+    for ax, (env, disturbances) in zip(axes[0], panels):
+        panel = [r for r in evaluation if (r["env"], r["disturbances"]) == (env, disturbances)]
+        delays = [d for d in DELAYS if any(r["delay"] == d for r in panel)]
+        lines = defaultdict(dict)
+        for r in panel:
+            if r["delay"] in delays:
+                lines[_strategy_line(r)][delays.index(r["delay"])] = r
+        for i, (name, points) in enumerate(sorted(lines.items())):
+            xs = sorted(points)
+            style = dict(marker="*", ms=11, color="C3") if "TDHD" in name else dict(marker="o", color=f"C{i % 10}")
+            ax.plot([x + 0.03 * i for x in xs], [100 * points[x]["rates"]["e2e"]["value"] for x in xs], "-",
+                    alpha=0.6, label=name, **style)
+            for x in xs:
+                ax.errorbar([x + 0.03 * i], [100 * points[x]["rates"]["e2e"]["value"]],
+                            yerr=_bar(points[x]["rates"]["e2e"]), capsize=2, ls="none", color=style["color"])
+        ax.set_xticks(range(len(delays)), [d or "hold d=1" for d in delays])
+        ax.set(title=f"{env}, {disturbances or 'no disturbances'}", xlabel="inference delay (latency model)",
+               ylabel="SR_e2e (%)", ylim=(-3, 103))
+        ax.legend(fontsize=6)
+    return _save(fig, path)
+
+
+def plot_level(runs: list[dict], metrics: list[dict], level: str, path: str | Path) -> Path:
+    """SR_e2e against the level of one disturbance (``env.disturbances.<level>`` of each run),
+    one line per strategy, a panel per (env, delay); Wilson 95% bars."""
+    values = {}  # (checkpoint, strategy, disturbances label) -> the level
+    for m in metrics:
+        if level in (m.get("disturbances") or {}):
+            values[(m["checkpoint"], m["strategy"], _disturbances(m))] = float(m["disturbances"][level])
+    evaluation = [r for r in runs if r["split"] == "evaluation" and (r["checkpoint"], r["strategy"], r["disturbances"]) in values]
+    if not evaluation:
+        raise ValueError(f"no evaluation run records the disturbance {level!r} (env.disturbances.{level}).")
+    panels = list(dict.fromkeys((r["env"], r["delay"]) for r in evaluation))
+    fig, axes = _figure(len(panels))
+    for ax, (env, delay) in zip(axes[0], panels):
+        lines = defaultdict(list)
+        for r in evaluation:
+            if (r["env"], r["delay"]) == (env, delay):
+                lines[_strategy_line(r)].append((values[(r["checkpoint"], r["strategy"], r["disturbances"])], r))
+        for i, (name, points) in enumerate(sorted(lines.items())):
+            points.sort(key=lambda p: p[0])
+            style = dict(marker="*", ms=11, color="C3") if "TDHD" in name else dict(marker="o", color=f"C{i % 10}")
+            xs, ys = [p[0] for p in points], [100 * p[1]["rates"]["e2e"]["value"] for p in points]
+            ax.plot(xs, ys, "-", alpha=0.6, label=name, **style)
+            ax.errorbar(xs, ys, yerr=np.concatenate([_bar(p[1]["rates"]["e2e"]) for p in points], axis=1),
+                        capsize=2, ls="none", color=style["color"])
+        ax.set(title=f"{env}, {delay or 'hold d=1'}", xlabel=f"env.disturbances.{level}", ylabel="SR_e2e (%)",
+               ylim=(-3, 103))
+        ax.legend(fontsize=6)
+    return _save(fig, path)
+
+
+def event_profile(run_dir: str | Path, window: int = 60, bin_steps: int = 5) -> dict:
+    """Executed length and divergence of one evaluation run's chunks around each stage's
+    contact event: for every episode and stage whose predicate held at step ``e``
+    (episodes.csv's ``<stage>_step``), the chunks that start within ``window`` steps of ``e``,
+    binned by ``start_step - e``. Returns ``{stage: {"offset", "exec_len", "statistic",
+    "chunks"}}`` (bin centres, the bins' mean executed length and mean per-chunk statistic
+    (the strategy's divergence averaged over the chunk's steps), chunks per bin)."""
+    run_dir = Path(run_dir)
+    episodes = list(csv.DictReader((run_dir / "episodes.csv").open()))
+    chunks = list(csv.DictReader((run_dir / "chunks.csv").open()))
+    statistic_name = json.loads((run_dir / "metrics.json").read_text())["statistic"]
+    statistic = np.load(run_dir / f"{statistic_name}.npy")  # [chunks, H], the rows of chunks.csv
+    if len(statistic) != len(chunks):
+        raise ValueError(f"{run_dir}: {len(chunks)} chunks in chunks.csv but {len(statistic)} rows in {statistic_name}.npy.")
+    stages = [k[:-len("_step")] for k in (episodes[0] if episodes else {}) if k.endswith("_step")]
+    if not stages:
+        raise ValueError(f"{run_dir}/episodes.csv has no <stage>_step columns: re-run tdhd_rl.evaluate.")
+    edges = np.arange(-window, window + bin_steps, bin_steps)
+    out = {}
+    with np.errstate(all="ignore"):
+        per_chunk = np.nanmean(np.where(np.isfinite(statistic), statistic, np.nan), axis=1)
+    for stage in stages:
+        events = {int(ep["episode"]): int(ep[f"{stage}_step"]) for ep in episodes if ep[f"{stage}_step"] != ""}
+        offsets, lens, stats = [], [], []
+        for c, value in zip(chunks, per_chunk):
+            event = events.get(int(c["episode"]))
+            if event is not None and -window <= int(c["start_step"]) - event < window:
+                offsets.append(int(c["start_step"]) - event)
+                lens.append(int(c["exec_len"]))
+                stats.append(value)
+        which = np.digitize(offsets, edges) - 1
+        out[stage] = {
+            "offset": (edges[:-1] + bin_steps / 2).tolist(),
+            "exec_len": [float(np.mean(np.array(lens)[which == b])) if (which == b).any() else None
+                         for b in range(len(edges) - 1)],
+            "statistic": [float(np.nanmean(np.array(stats)[which == b])) if (which == b).any() else None
+                          for b in range(len(edges) - 1)],
+            "chunks": [int((which == b).sum()) for b in range(len(edges) - 1)],
+        }
+    return out
+
+
+def _tdhd_dirs(roots) -> list[tuple[Path, dict]]:
+    found = []
+    for root in _roots(roots):
+        for path in sorted(root.rglob("metrics.json")):
+            m = json.loads(path.read_text())
+            if _kind(m.get("strategy_config") or {}) == "TDHDTransform" and (m.get("split") or "evaluation") == "evaluation" \
+                    and (path.parent / "episodes.csv").exists() and (path.parent / "chunks.csv").exists():
+                found.append((path.parent, m))
+    return found
+
+
+def plot_events(roots, path: str | Path) -> Path:
+    """:func:`event_profile` of every TDHD evaluation run under ``roots``: a column per run
+    (its env and condition), executed length (top) and mean divergence (bottom) against the
+    chunk's start relative to each stage's contact event."""
+    runs = [(d, m) for d, m in _tdhd_dirs(roots) if "_step" in (d / "episodes.csv").open().readline()]
+    if not runs:
+        raise ValueError("no TDHD evaluation run with per-stage event steps (episodes.csv <stage>_step) to plot.")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(runs), figsize=(4.6 * len(runs), 6.2), squeeze=False)
+    for col, (run_dir, m) in enumerate(runs):
+        profile = event_profile(run_dir)
+        for i, (stage, p) in enumerate(profile.items()):
+            keep = [j for j, n in enumerate(p["chunks"]) if n >= 3]  # bins with a few chunks
+            xs = [p["offset"][j] for j in keep]
+            axes[0, col].plot(xs, [p["exec_len"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
+            axes[1, col].plot(xs, [p["statistic"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
+        condition = ", ".join(x for x in (_latency(m), _disturbances(m)) if x) or "hold d=1"
+        axes[0, col].set(title=f"{m['env']}, {condition}", ylabel="executed length (steps)")
+        axes[1, col].set(xlabel="chunk start - event step (control steps)", ylabel=f"mean {m['statistic']} per chunk",
+                         yscale="log")
+        for ax in axes[:, col]:
+            ax.axvline(0, color="k", lw=0.6)
+            ax.legend(fontsize=6)
+    return _save(fig, path)
+
+
+def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:
+    """Every table and plot of the study (the module docstring) into ``out_dir``; returns the
+    paths written."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = load_runs(roots)
+    written = {"tables": out_dir / "tables.md"}
+    write_text_atomic(written["tables"], summarize(roots))
+    written["pareto"] = plot_pareto(roots, out_dir / "pareto.png")
+    written["delay"] = plot_delay(runs, out_dir / "delay.png")
+    if level:
+        metrics = [json.loads(p.read_text()) for r in _roots(roots) for p in sorted(r.rglob("metrics.json"))]
+        written["level"] = plot_level(runs, metrics, level, out_dir / "level.png")
+    if _tdhd_dirs(roots):
+        written["events"] = plot_events(roots, out_dir / "events.png")
+    return written
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("root", type=Path, nargs="+", help="folders of the study's runs (several machines' are merged)")
+    parser.add_argument("--out-dir", type=Path, required=True)
+    parser.add_argument("--level", default=None, help="a disturbance (env.disturbances.<name>) to plot SR_e2e against")
+    args = parser.parse_args(argv)
+    for name, path in write_study(args.root, args.out_dir, args.level).items():
+        print(f"{name}: {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""The study: execution costs (jerk at chunk switches, safety clamps, contact events), resumable
+cells, conditions and calibration-seed s_best in the tables, the study's configs and plots, and
+the cluster launchers."""
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdhd_rl.metrics import Rate, switch_jerk
+from tests.test_evaluate import _metrics, eval_cfg, tiny_checkpoint  # noqa: F401  (the fixture)
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+# -- the cost metrics ---------------------------------------------------------------------------
+def test_switch_jerk_splits_windows_at_switches():
+    # one point moving at constant velocity (no jerk), then a 1 mm step at t = 6
+    x = np.zeros((12, 1, 3))
+    x[:, 0, 0] = 0.001 * np.arange(12)
+    x[6:, 0, 0] += 0.001
+    at, elsewhere = switch_jerk(x, [(5, 6)], hz=30.0)
+    # the windows t .. t+3 that overlap steps 5..6 are t = 2 .. 6; the step h shows in t = 3, 4, 5
+    # as h, -2h, h (the third difference of a step), times hz^3
+    assert len(at) == 5 and len(elsewhere) == 4
+    np.testing.assert_allclose(at, [0.0, 27.0, 54.0, 27.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(elsewhere, 0.0, atol=1e-9)
+    # the largest over points; too short an episode; bad input named
+    two = np.concatenate([x, 2 * x], axis=1)
+    assert switch_jerk(two, [(5, 6)], 30.0)[0].max() == pytest.approx(2 * at.max())
+    assert all(a.size == 0 for a in switch_jerk(x[:3], [], 30.0))
+    with pytest.raises(ValueError, match=r"positions must be \[T, points, 3\]"):
+        switch_jerk(x[:, 0], [], 30.0)
+    with pytest.raises(ValueError, match="hz must be > 0"):
+        switch_jerk(x, [], 0.0)
+    with pytest.raises(ValueError, match=r"first <= last, got \(6, 5\)"):
+        switch_jerk(x, [(6, 5)], 30.0)
+
+
+def test_evaluate_records_costs_events_and_the_cell(tiny_checkpoint, tmp_path):  # noqa: F811
+    from tdhd_rl.evaluate import evaluate
+
+    out = tmp_path / "run"
+    metrics = evaluate(eval_cfg(tiny_checkpoint, out, "fixed", episodes=2, hold_steps=2, **{"strategy.s": 5, "video.episodes": 0}))
+    assert metrics["split"] == "evaluation" and metrics["seed"] == 1000 and metrics["cell"]["hold_steps"] == 2
+    assert metrics["mean_duration_s"] == pytest.approx(metrics["mean_steps"] / 30.0)
+    assert set(metrics["jerk"]) == {"at_switch", "elsewhere"} and metrics["jerk"]["at_switch"] >= 0
+    assert set(metrics["clamped_steps_per_episode"]) == {"workspace", "velocity", "jaw"}
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    assert {"reach_step", "clamped_steps"} <= set(rows[0])
+    for row in rows:  # an episode's reach event is a step of it exactly when it reached
+        assert (row["reach_step"] != "") == (row["reach"] == "True")
+        if row["reach_step"]:
+            assert 0 <= int(row["reach_step"]) < int(row["steps"])
+        clamped = int(row["clamped_steps"])
+        assert 0 <= clamped <= 3 * int(row["steps"])
+
+
+def test_a_finished_cell_is_kept_and_another_cell_is_refused(tiny_checkpoint, tmp_path, monkeypatch):  # noqa: F811
+    import tdhd_rl.evaluate as ev
+
+    cfg = eval_cfg(tiny_checkpoint, tmp_path, "fixed", episodes=2, **{"strategy.s": 5, "video.episodes": 0})
+    first = ev.evaluate(cfg)
+
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("a finished cell was re-run")
+
+    monkeypatch.setattr(ev, "make_collector", no_rollouts)
+    assert ev.evaluate(cfg) == json.loads((tmp_path / "metrics.json").read_text()) == json.loads(json.dumps(first))
+    with pytest.raises(ValueError, match=r"finished run of another cell \(it differs in \['strategy'\]\).*resume=false"):
+        ev.evaluate({**cfg, "strategy": {**cfg["strategy"], "s": 6}})
+    with pytest.raises(AssertionError, match="re-run"):
+        ev.evaluate({**cfg, "resume": False})
+    with pytest.raises(ValueError, match="split must be one of"):
+        ev.evaluate({**cfg, "split": "test"})
+
+
+def test_disturbances_are_named_by_choice_and_overrides():
+    from tdhd_rl.evaluate import disturbances_name
+
+    assert disturbances_name(None, ["strategy=fixed"]) == "none"
+    assert disturbances_name("eval", []) == "eval"
+    assert disturbances_name("none", ["env.disturbances.needle_slip=0.04"]) == "none + env.disturbances.needle_slip=0.04"
+    assert disturbances_name(None, ["+env.disturbances.latency=2"]) == "env.disturbances.latency=2"
+
+
+# -- tables ---------------------------------------------------------------------------------------
+def _cell(root, s, successes, trials, *, split="evaluation", disturbances="eval", tdhd=False):
+    config = ({"_target_": "tdhd_rl.transforms.TDHDTransform", "s_max": 25, "s_min": 5} if tdhd else
+              {"_target_": "tdhd_rl.transforms.FixedHorizon", "s": s})
+    strategy = "TDHDTransform(...)" if tdhd else f"FixedHorizon(s={s})"
+    _metrics(root, strategy, (trials, successes), trials, config=config, replans=100.0 / (s or 10))
+    m = json.loads((root / "metrics.json").read_text())
+    m.update(split=split, disturbances_name=disturbances, hold_steps=3, latency="hold",
+             jerk={"at_switch": 100.0, "elsewhere": 10.0}, clamped_steps_per_episode={"velocity": 4.0, "jaw": 1.0},
+             mean_duration_s=9.5)
+    (root / "metrics.json").write_text(json.dumps(m))
+
+
+def test_summarize_picks_s_best_on_the_calibration_seeds_per_condition(tmp_path):
+    from tdhd_rl.summarize import load_runs, summarize
+
+    a, b = tmp_path / "machine_a", tmp_path / "machine_b"  # two machines' output folders, merged
+    _cell(a / "e5", 5, 60, 100)
+    _cell(a / "e25", 25, 70, 100)
+    _cell(b / "tdhd", None, 75, 100, tdhd=True)
+    _cell(b / "c5", 5, 80, 100, split="calibration")  # s = 5 is best on the calibration seeds
+    _cell(b / "c25", 25, 50, 100, split="calibration")
+    _cell(a / "none25", 25, 90, 100, disturbances="none")  # another condition: its own Table II
+    runs = load_runs([a, b])
+    assert {r["split"] for r in runs} == {"evaluation", "calibration"} and len(runs) == 6
+    table = summarize([a, b])
+    assert "### Table II (needle): execution strategies, pi0 (runs/a/policy.pt), hold d=3, disturbances eval (%)" in table
+    assert "### Table II (needle): execution strategies, pi0 (runs/a/policy.pt), hold d=3 (%)" in table
+    assert "| Fixed s_best (s=5, chosen on the calibration seeds) | 100.0 [96-100] (n=100) | 60.0 [50-69] (n=100) |" in table
+    assert "| Fixed s_best on these trials (s=25, the paper's choice) |" in table
+    # TDHD's p against the calibrated s_best (75/100 vs 60/100), then the costs
+    p = f"{__import__('tdhd_rl.metrics', fromlist=['x']).fisher_exact_p(75, 100, 60, 100):.2g}"
+    assert f"| 75.0 [66-82] (n=100) | {p} | 10.0 | 9.5 | 100 | 5 |" in table
+    # calibration runs are not reported in Table I
+    table_one = table.split("### Table II")[0]
+    assert table_one.count("fixed s=5") == 1 and Rate(80, 100).value == 0.8
+
+
+# -- configs ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("suite", ["needle", "tissue"])
+def test_study_configs_compose(suite):
+    from hydra import compose, initialize_config_dir
+
+    import tdhd_rl.evaluate  # noqa: F401  (registers the strategy schemas)
+
+    experiments = sorted(p.stem for p in (CONF / "experiment").glob(f"study_{suite}*.yaml"))
+    assert f"study_{suite}" in experiments and f"study_{suite}_calibration" in experiments
+    for name in experiments:
+        with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+            cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
+        assert cfg.env.name == suite and Path(cfg.checkpoint).exists(), name
+        params = cfg.hydra.sweeper.params
+        for option in str(params.strategy).split(","):
+            assert (CONF / "strategy" / f"{option}.yaml").exists(), (name, option)
+        for option in str(params["+delay"]).split(","):
+            assert (CONF / "delay" / f"{option}.yaml").exists(), (name, option)
+        for option in str(params["+disturbances"]).split(","):
+            assert (CONF / "disturbances" / f"{option}.yaml").exists(), (name, option)
+        assert cfg.split == ("calibration" if name.endswith("_calibration") else "evaluation")
+        assert cfg.seed != 1000 if cfg.split == "calibration" else cfg.seed == 1000
+        assert cfg.episodes >= (100 if name in (f"study_{suite}", f"study_{suite}_calibration") else 50)
+
+
+# -- plots --------------------------------------------------------------------------------------------
+def test_study_report_writes_tables_and_plots(tiny_checkpoint, tmp_path):  # noqa: F811
+    from tdhd_rl.evaluate import evaluate
+    from tdhd_rl.study import event_profile, main
+
+    root = tmp_path / "runs"
+    for name, strategy, extra in (("f5", "fixed", {"strategy.s": 5}), ("tdhd", "tdhd", {"strategy.s_max": 10}),
+                                  ("f5_d0", "fixed", {"strategy.s": 5, "hold_steps": 0})):
+        evaluate(eval_cfg(tiny_checkpoint, root / name, strategy, episodes=2, **{"video.episodes": 0}, **extra))
+    profile = event_profile(root / "tdhd")
+    assert set(profile) == {"reach"} and sum(profile["reach"]["chunks"]) >= 0
+    main([str(root), "--out-dir", str(tmp_path / "study")])
+    for name in ("tables.md", "pareto.png", "delay.png", "events.png"):
+        assert (tmp_path / "study" / name).stat().st_size > 1000, name
+    main([str(root), "--out-dir", str(tmp_path / "study"), "--level", "needle_slip"])  # every run's is 0.0
+    assert (tmp_path / "study" / "level.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="boundary_drift"):  # a tissue disturbance: no needle run has it
+        main([str(root), "--out-dir", str(tmp_path / "study"), "--level", "boundary_drift"])
+
+
+# -- launchers ------------------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", [
+    ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=20"],
+    ["hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false",
+     "+hydra.launcher.ray.init._node_ip_address=127.0.0.1"],  # a local instance on loopback
+], ids=["submitit_local", "ray"])
+def test_a_sweep_runs_on_a_cluster_launcher_and_resumes(tiny_checkpoint, tmp_path, launcher):  # noqa: F811
+    import os
+
+    sweep = tmp_path / "sweep"
+    args = [sys.executable, "-m", "tdhd_rl.evaluate", "--multirun", *launcher, "strategy=fixed_s5,fixed_s10",
+            f"checkpoint={tiny_checkpoint}", "env=needle_reach", "env.image_size=[16,16]", "env.max_steps=30",
+            "episodes=2", "chunks_per_batch=2", "threads=1", "video.episodes=0", f"hydra.sweep.dir={sweep}",
+            "hydra.sweep.subdir=${hydra:job.override_dirname}"]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    subprocess.run(args, check=True, cwd=tmp_path, capture_output=True, env=env, timeout=900)
+    cells = sorted(sweep.rglob("metrics.json"))  # one folder per cell, named by its overrides
+    assert len(cells) == 2
+    kept, killed = cells
+    stamp = kept.stat().st_mtime_ns
+    killed.unlink()  # as if the sweep was killed before this cell finished
+    subprocess.run(args, check=True, cwd=tmp_path, capture_output=True, env=env, timeout=900)
+    assert killed.exists() and kept.stat().st_mtime_ns == stamp  # the finished cell was kept
