@@ -25,32 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from tdhd_rl._io import atomic_path, write_text_atomic
-from tdhd_rl.summarize import _disturbances, _execution, _kind, _latency, _roots, load_runs, plot_pareto, summarize
+from tdhd_rl._io import write_text_atomic
+from tdhd_rl.summarize import (_disturbances, _kind, _latency, _roots, error_bar, load_runs, plot_pareto, save_png,
+                               strategy_label, summarize)
 
 __all__ = ["event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
 
 DELAYS = ("hold d=0", "", "hold d=3", "concurrent d=3")  #: the delay labels in plotting order ("": d=1 hold)
-
-
-def _save(fig, path: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _bar(rate: dict) -> list[list[float]]:
-    return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
-
-
-def _strategy_line(run: dict) -> str:
-    """A run's line in the condition plots: its execution without the condition."""
-    return _execution({**run, "latency": "RTC" if run.get("rtc") else "", "disturbances": ""}).replace(", RTC", " + RTC")
 
 
 def _figure(n: int):
@@ -62,14 +43,23 @@ def _figure(n: int):
     return plt.subplots(1, n, figsize=(5.5 * n, 3.8), squeeze=False)
 
 
+def _styles(runs: list[dict]) -> dict:
+    """A line style per strategy, the same in every panel: TDHD a red star, the others by name."""
+    names = sorted({strategy_label(r) for r in runs})
+    others = [n for n in names if "TDHD" not in n]
+    return {n: (dict(marker="*", ms=11, color="C3") if "TDHD" in n else
+                dict(marker="o", color=f"C{[0, 1, 2, 4, 5, 6, 7, 8, 9][others.index(n) % 9]}")) for n in names}
+
+
 def plot_delay(runs: list[dict], path: str | Path) -> Path:
     """SR_e2e against the inference delay, one panel per (env, disturbances), one line per
-    strategy (s_best from the calibration runs where there are any is drawn as the fixed
-    horizon it chose); Wilson 95% bars."""
+    strategy (each fixed horizon, TDHD, the other strategies; a strategy's colour is the same
+    in every panel); Wilson 95% bars."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
     panels = list(dict.fromkeys((r["env"], r["disturbances"]) for r in evaluation))
     if not panels:
         raise ValueError("no evaluation runs to plot.")
+    styles = _styles(evaluation)
     fig, axes = _figure(len(panels))
     for ax, (env, disturbances) in zip(axes[0], panels):
         panel = [r for r in evaluation if (r["env"], r["disturbances"]) == (env, disturbances)]
@@ -77,20 +67,20 @@ def plot_delay(runs: list[dict], path: str | Path) -> Path:
         lines = defaultdict(dict)
         for r in panel:
             if r["delay"] in delays:
-                lines[_strategy_line(r)][delays.index(r["delay"])] = r
+                lines[strategy_label(r)][delays.index(r["delay"])] = r
         for i, (name, points) in enumerate(sorted(lines.items())):
             xs = sorted(points)
-            style = dict(marker="*", ms=11, color="C3") if "TDHD" in name else dict(marker="o", color=f"C{i % 10}")
+            style = styles[name]
             ax.plot([x + 0.03 * i for x in xs], [100 * points[x]["rates"]["e2e"]["value"] for x in xs], "-",
                     alpha=0.6, label=name, **style)
             for x in xs:
                 ax.errorbar([x + 0.03 * i], [100 * points[x]["rates"]["e2e"]["value"]],
-                            yerr=_bar(points[x]["rates"]["e2e"]), capsize=2, ls="none", color=style["color"])
+                            yerr=error_bar(points[x]["rates"]["e2e"]), capsize=2, ls="none", color=style["color"])
         ax.set_xticks(range(len(delays)), [d or "hold d=1" for d in delays])
         ax.set(title=f"{env}, {disturbances or 'no disturbances'}", xlabel="inference delay (latency model)",
                ylabel="SR_e2e (%)", ylim=(-3, 103))
         ax.legend(fontsize=6)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_level(runs: list[dict], metrics: list[dict], level: str, path: str | Path) -> Path:
@@ -104,23 +94,24 @@ def plot_level(runs: list[dict], metrics: list[dict], level: str, path: str | Pa
     if not evaluation:
         raise ValueError(f"no evaluation run records the disturbance {level!r} (env.disturbances.{level}).")
     panels = list(dict.fromkeys((r["env"], r["delay"]) for r in evaluation))
+    styles = _styles(evaluation)
     fig, axes = _figure(len(panels))
     for ax, (env, delay) in zip(axes[0], panels):
         lines = defaultdict(list)
         for r in evaluation:
             if (r["env"], r["delay"]) == (env, delay):
-                lines[_strategy_line(r)].append((values[(r["checkpoint"], r["strategy"], r["disturbances"])], r))
+                lines[strategy_label(r)].append((values[(r["checkpoint"], r["strategy"], r["disturbances"])], r))
         for i, (name, points) in enumerate(sorted(lines.items())):
             points.sort(key=lambda p: p[0])
-            style = dict(marker="*", ms=11, color="C3") if "TDHD" in name else dict(marker="o", color=f"C{i % 10}")
+            style = styles[name]
             xs, ys = [p[0] for p in points], [100 * p[1]["rates"]["e2e"]["value"] for p in points]
             ax.plot(xs, ys, "-", alpha=0.6, label=name, **style)
-            ax.errorbar(xs, ys, yerr=np.concatenate([_bar(p[1]["rates"]["e2e"]) for p in points], axis=1),
+            ax.errorbar(xs, ys, yerr=np.concatenate([error_bar(p[1]["rates"]["e2e"]) for p in points], axis=1),
                         capsize=2, ls="none", color=style["color"])
         ax.set(title=f"{env}, {delay or 'hold d=1'}", xlabel=f"env.disturbances.{level}", ylabel="SR_e2e (%)",
                ylim=(-3, 103))
         ax.legend(fontsize=6)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def event_profile(run_dir: str | Path, window: int = 60, bin_steps: int = 5) -> dict:
@@ -203,7 +194,7 @@ def plot_events(roots, path: str | Path) -> Path:
         for ax in axes[:, col]:
             ax.axvline(0, color="k", lw=0.6)
             ax.legend(fontsize=6)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:

@@ -34,7 +34,7 @@ from pathlib import Path
 from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.metrics import Rate, fisher_exact_p
 
-__all__ = ["load_runs", "plot_pareto", "plot_sweep", "summarize"]
+__all__ = ["error_bar", "load_runs", "plot_pareto", "plot_sweep", "save_png", "strategy_label", "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -287,6 +287,28 @@ def summarize(root: str | Path | list) -> str:
     return "\n".join(out)
 
 
+def save_png(fig, path: str | Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (PNG, atomically) and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def error_bar(rate: dict) -> list[list[float]]:
+    """matplotlib's ``yerr`` [%] of one rate's Wilson 95% interval."""
+    return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
+
+
+def strategy_label(run: dict) -> str:
+    """A run's execution without its condition (for plots whose panels are conditions)."""
+    return _execution({**run, "latency": "RTC" if run.get("rtc") else "", "disturbances": ""})
+
+
 def plot_sweep(root: str | Path, path: str | Path) -> Path:
     """Per-stage success (hierarchical) and SR_e2e against the fixed horizon s, with TDHD as a
     dashed line at its mean executed length, one panel per (env, checkpoint); Wilson 95% bars."""
@@ -315,18 +337,12 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
                     lens = [v for v in r["mean_exec_len"].values()]
                     x = sum(lens) / len(lens) if lens else 0
                     rate = r["rates"][name]
-                    yerr = [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
-                    ax.errorbar([x], [100 * rate["value"]], yerr=yerr, marker="*", ms=12, capsize=3, color=color,
+                    ax.errorbar([x], [100 * rate["value"]], yerr=error_bar(rate), marker="*", ms=12, capsize=3, color=color,
                                 ls="none", label=f"{name} (TDHD, at its mean exec len)")
         ax.set(title=f"{env} - {Path(checkpoint).name}", xlabel="executed length per chunk (steps)",
                ylabel="success (%)", ylim=(-3, 103))
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def plot_pareto(root: str | Path, path: str | Path) -> Path:
@@ -345,9 +361,6 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
     panels = list(dict.fromkeys((r["env"], r["checkpoint"], _condition(r)) for r in runs))
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), squeeze=False)
 
-    def bar(rate):
-        return [[100 * max(0.0, rate["value"] - rate["ci95"][0])], [100 * max(0.0, rate["ci95"][1] - rate["value"])]]
-
     for ax, (env, checkpoint, condition) in zip(axes[0], panels):
         ck = [r for r in runs if (r["env"], r["checkpoint"], _condition(r)) == (env, checkpoint, condition)]
         fixed = sorted((r for r in ck if _fixed_s(r) is not None and not r.get("rtc")), key=_fixed_s)
@@ -355,24 +368,19 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
             xs, ys = [r["replans_per_episode"] for r in fixed], [100 * r["rates"]["e2e"]["value"] for r in fixed]
             ax.plot(xs, ys, "-", color="C0", alpha=0.5)
             for r, x, y in zip(fixed, xs, ys):
-                ax.errorbar([x], [y], yerr=bar(r["rates"]["e2e"]), marker="o", capsize=3, color="C0", ls="none")
+                ax.errorbar([x], [y], yerr=error_bar(r["rates"]["e2e"]), marker="o", capsize=3, color="C0", ls="none")
                 ax.annotate(f"s={_fixed_s(r)}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
         for i, r in enumerate(r for r in ck if r not in fixed):
             marker, color = ("*", "C3") if _is_tdhd(r) else ("D", f"C{(i % 7) + 1}")
-            ax.errorbar([r["replans_per_episode"]], [100 * r["rates"]["e2e"]["value"]], yerr=bar(r["rates"]["e2e"]),
+            ax.errorbar([r["replans_per_episode"]], [100 * r["rates"]["e2e"]["value"]], yerr=error_bar(r["rates"]["e2e"]),
                         marker=marker, ms=11 if marker == "*" else 6, capsize=3, color=color, ls="none",
-                        label=_execution({**r, "latency": "RTC" if r.get("rtc") else "", "disturbances": ""}))
+                        label=strategy_label(r))
         ax.set(title=f"{env} - {Path(checkpoint).name}" + (f"\n{condition}" if condition else ""),
                xlabel="policy calls per episode (chunks)",
                ylabel="SR_e2e (%)", ylim=(-3, 103))
         ax.plot([], [], "o-", color="C0", label="fixed s")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def main(argv=None) -> None:
