@@ -122,6 +122,12 @@ def _roots(root) -> list[Path]:
     return [Path(r) for r in ([root] if isinstance(root, (str, Path)) else root)]
 
 
+def _order(group) -> tuple:
+    (env, checkpoint, strategy, latency, disturbances, split), ms = group
+    s = _fixed_s({"strategy_config": ms[0]["strategy_config"]})
+    return env, checkpoint, split, latency, disturbances, s is None, s or 0, strategy
+
+
 def load_runs(root: str | Path | list) -> list[dict]:
     """The runs under ``root`` (a folder, or several: e.g. the output folders of several
     machines), pooled per (env, checkpoint, strategy, latency model, disturbances, split), in a
@@ -136,7 +142,8 @@ def load_runs(root: str | Path | list) -> list[dict]:
         groups[(m.get("env", ""), m["checkpoint"], m["strategy"], _latency(m), _disturbances(m),
                 m.get("split") or "evaluation")].append(m)
     runs = []
-    for (env, checkpoint, strategy, latency, disturbances, split), ms in groups.items():
+    # in a stable order: by cell, the fixed horizons by s (fixed_s5 before fixed_s10)
+    for (env, checkpoint, strategy, latency, disturbances, split), ms in sorted(groups.items(), key=_order):
         rates = {}
         for name in dict.fromkeys(k for m in ms for k in m["rates"]):
             rate = Rate(sum(m["rates"][name]["successes"] for m in ms if name in m["rates"]),
