@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from tdhd_rl._io import write_text_atomic
-from tdhd_rl.summarize import (_disturbances, _kind, _latency, _roots, error_bar, load_runs, plot_pareto, save_png,
-                               strategy_label, summarize)
+from tdhd_rl.summarize import (_is_tdhd, error_bar, load_runs, plot_pareto, save_png, strategy_label,
+                               summarize)
 
 __all__ = ["event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
 
@@ -83,14 +83,10 @@ def plot_delay(runs: list[dict], path: str | Path) -> Path:
     return save_png(fig, path)
 
 
-def plot_level(runs: list[dict], metrics: list[dict], level: str, path: str | Path) -> Path:
+def plot_level(runs: list[dict], level: str, path: str | Path) -> Path:
     """SR_e2e against the level of one disturbance (``env.disturbances.<level>`` of each run),
     one line per strategy, a panel per (env, delay); Wilson 95% bars."""
-    values = {}  # (checkpoint, strategy, disturbances label) -> the level
-    for m in metrics:
-        if level in (m.get("disturbances") or {}):
-            values[(m["checkpoint"], m["strategy"], _disturbances(m))] = float(m["disturbances"][level])
-    evaluation = [r for r in runs if r["split"] == "evaluation" and (r["checkpoint"], r["strategy"], r["disturbances"]) in values]
+    evaluation = [r for r in runs if r["split"] == "evaluation" and level in r["disturbance_values"]]
     if not evaluation:
         raise ValueError(f"no evaluation run records the disturbance {level!r} (env.disturbances.{level}).")
     panels = list(dict.fromkeys((r["env"], r["delay"]) for r in evaluation))
@@ -100,8 +96,8 @@ def plot_level(runs: list[dict], metrics: list[dict], level: str, path: str | Pa
         lines = defaultdict(list)
         for r in evaluation:
             if (r["env"], r["delay"]) == (env, delay):
-                lines[strategy_label(r)].append((values[(r["checkpoint"], r["strategy"], r["disturbances"])], r))
-        for i, (name, points) in enumerate(sorted(lines.items())):
+                lines[strategy_label(r)].append((float(r["disturbance_values"][level]), r))
+        for name, points in sorted(lines.items()):
             points.sort(key=lambda p: p[0])
             style = styles[name]
             xs, ys = [p[0] for p in points], [100 * p[1]["rates"]["e2e"]["value"] for p in points]
@@ -156,40 +152,39 @@ def event_profile(run_dir: str | Path, window: int = 60, bin_steps: int = 5) -> 
     return out
 
 
-def _tdhd_dirs(roots) -> list[tuple[Path, dict]]:
-    found = []
-    for root in _roots(roots):
-        for path in sorted(root.rglob("metrics.json")):
-            m = json.loads(path.read_text())
-            if _kind(m.get("strategy_config") or {}) == "TDHDTransform" and (m.get("split") or "evaluation") == "evaluation" \
-                    and (path.parent / "episodes.csv").exists() and (path.parent / "chunks.csv").exists():
-                found.append((path.parent, m))
-    return found
+def _has_events(run_dir: Path) -> bool:
+    """Whether a run folder's episodes.csv has the contact-event columns (``<stage>_step``)."""
+    path = run_dir / "episodes.csv"
+    if not (path.exists() and (run_dir / "chunks.csv").exists()):
+        return False
+    with path.open() as f:
+        return "_step" in f.readline()
 
 
-def plot_events(roots, path: str | Path) -> Path:
-    """:func:`event_profile` of every TDHD evaluation run under ``roots``: a column per run
-    (its env and condition), executed length (top) and mean divergence (bottom) against the
-    chunk's start relative to each stage's contact event."""
-    runs = [(d, m) for d, m in _tdhd_dirs(roots) if "_step" in (d / "episodes.csv").open().readline()]
-    if not runs:
+def plot_events(runs: list[dict], path: str | Path) -> Path:
+    """:func:`event_profile` of every TDHD evaluation run among ``runs`` (:func:`load_runs`'s):
+    a column per run folder (its env and condition), executed length (top) and mean divergence
+    (bottom) against the chunk's start relative to each stage's contact event."""
+    folders = [(d, r) for r in runs if _is_tdhd(r) and r["split"] == "evaluation" for d in r["dirs"] if _has_events(d)]
+    if not folders:
         raise ValueError("no TDHD evaluation run with per-stage event steps (episodes.csv <stage>_step) to plot.")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(runs), figsize=(4.6 * len(runs), 6.2), squeeze=False)
-    for col, (run_dir, m) in enumerate(runs):
+    fig, axes = plt.subplots(2, len(folders), figsize=(4.6 * len(folders), 6.2), squeeze=False)
+    for col, (run_dir, r) in enumerate(folders):
         profile = event_profile(run_dir)
         for i, (stage, p) in enumerate(profile.items()):
             keep = [j for j, n in enumerate(p["chunks"]) if n >= 3]  # bins with a few chunks
             xs = [p["offset"][j] for j in keep]
             axes[0, col].plot(xs, [p["exec_len"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
             axes[1, col].plot(xs, [p["statistic"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
-        condition = ", ".join(x for x in (_latency(m), _disturbances(m)) if x) or "hold d=1"
-        axes[0, col].set(title=f"{m['env']}, {condition}", ylabel="executed length (steps)")
-        axes[1, col].set(xlabel="chunk start - event step (control steps)", ylabel=f"mean {m['statistic']} per chunk",
+        condition = ", ".join(x for x in (r["latency"], r["disturbances"]) if x) or "hold d=1"  # RTC included
+        statistic = json.loads((run_dir / "metrics.json").read_text())["statistic"]
+        axes[0, col].set(title=f"{r['env']}, {condition}", ylabel="executed length (steps)")
+        axes[1, col].set(xlabel="chunk start - event step (control steps)", ylabel=f"mean {statistic} per chunk",
                          yscale="log")
         for ax in axes[:, col]:
             ax.axvline(0, color="k", lw=0.6)
@@ -202,16 +197,15 @@ def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:
     paths written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs = load_runs(roots)
+    runs = load_runs(roots)  # read once, for every table and plot
     written = {"tables": out_dir / "tables.md"}
-    write_text_atomic(written["tables"], summarize(roots))
-    written["pareto"] = plot_pareto(roots, out_dir / "pareto.png")
+    write_text_atomic(written["tables"], summarize(roots, runs=runs))
+    written["pareto"] = plot_pareto(roots, out_dir / "pareto.png", runs=runs)
     written["delay"] = plot_delay(runs, out_dir / "delay.png")
     if level:
-        metrics = [json.loads(p.read_text()) for r in _roots(roots) for p in sorted(r.rglob("metrics.json"))]
-        written["level"] = plot_level(runs, metrics, level, out_dir / "level.png")
-    if _tdhd_dirs(roots):
-        written["events"] = plot_events(roots, out_dir / "events.png")
+        written["level"] = plot_level(runs, level, out_dir / "level.png")
+    if any(_is_tdhd(r) and r["split"] == "evaluation" and any(map(_has_events, r["dirs"])) for r in runs):
+        written["events"] = plot_events(runs, out_dir / "events.png")
     return written
 
 

@@ -139,6 +139,7 @@ def load_runs(root: str | Path | list) -> list[dict]:
     for path in paths:
         m = json.loads(path.read_text())
         m["strategy_config"] = _strategy_config(path, m)
+        m["dir"] = path.parent
         groups[(m.get("env", ""), m["checkpoint"], m["strategy"], _latency(m), _disturbances(m),
                 m.get("split") or "evaluation")].append(m)
     runs = []
@@ -161,6 +162,8 @@ def load_runs(root: str | Path | list) -> list[dict]:
             "env": env, "checkpoint": checkpoint, "strategy": strategy, "latency": latency, "runs": len(ms),
             "delay": _latency({**ms[0], "rtc": {"enabled": False}}), "rtc": bool((ms[0].get("rtc") or {}).get("enabled")),
             "disturbances": disturbances, "split": split,
+            "disturbance_values": ms[0].get("disturbances") or {},  # the same in every run of the cell
+            "dirs": [m["dir"] for m in ms],  # the run folders pooled (episodes.csv, chunks.csv, ...)
             "strategy_config": ms[0]["strategy_config"],
             "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
             "strategy_name": ms[0].get("strategy_name"),
@@ -253,12 +256,12 @@ def _table_two(ck: list[dict], calibration: list[dict], stages: list[str]) -> li
             for r, name in named]
 
 
-def summarize(root: str | Path | list) -> str:
+def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
     """Table I, Table II and the run list of the evaluations under ``root`` (a folder or several;
-    Markdown). Table I and II report the evaluation runs; Table II is one table per checkpoint
+    Markdown; ``runs``: :func:`load_runs`'s of it, when already loaded). Table I and II report the evaluation runs; Table II is one table per checkpoint
     and condition (latency model, disturbances), its s_best chosen on the calibration runs of
     that checkpoint and condition where there are any."""
-    everything = load_runs(root)
+    everything = load_runs(root) if runs is None else runs
     runs = [r for r in everything if r["split"] == "evaluation"]
     out = []
     for env in dict.fromkeys(r["env"] for r in everything):
@@ -352,7 +355,7 @@ def plot_sweep(root: str | Path, path: str | Path) -> Path:
     return save_png(fig, path)
 
 
-def plot_pareto(root: str | Path, path: str | Path) -> Path:
+def plot_pareto(root: str | Path | list, path: str | Path, runs: list[dict] | None = None) -> Path:
     """SR_e2e against policy calls per episode (chunks per episode, the cost of replanning), one
     panel per (env, checkpoint, condition), evaluation runs only: the fixed horizons as a line (labelled with s), TDHD and the other
     strategies as points; Wilson 95% bars. Does an adaptive horizon reach the short horizons'
@@ -362,7 +365,8 @@ def plot_pareto(root: str | Path, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [r for r in load_runs(root) if r.get("replans_per_episode") is not None and r["split"] == "evaluation"]
+    runs = [r for r in (load_runs(root) if runs is None else runs)
+            if r.get("replans_per_episode") is not None and r["split"] == "evaluation"]
     if not runs:
         raise ValueError(f"{root}: no evaluation run records chunks per episode (replans_per_episode): re-run tdhd_rl.evaluate.")
     panels = list(dict.fromkeys((r["env"], r["checkpoint"], _condition(r)) for r in runs))
