@@ -201,7 +201,18 @@ POLICY_INTERNALS = (KV_CACHE, PREFIX_MASK, NORM_STATE)  #: what FlowMatchingPoli
 #: int64 [*B]: a training sample's index into ``EpisodeDataset.instructions`` (its text is
 #: attached at sampling time)
 INSTRUCTION_ID = (POLICY, "instruction_id")
-__all__ += ["INSTRUCTION_ID", "KV_CACHE", "NORM_STATE", "POLICY", "POLICY_INTERNALS", "PREFIX_MASK"]
+#: float [*B, V, K, 2] in [-1, 1]: each view's spatial-softmax keypoints (x, y), written by the
+#: prefix encoder only when asked (``keypoints=True``: the localization loss reads them)
+KEYPOINTS = (POLICY, "keypoints")
+__all__ += ["INSTRUCTION_ID", "KEYPOINTS", "KV_CACHE", "NORM_STATE", "POLICY", "POLICY_INTERNALS", "PREFIX_MASK"]
+
+# -- ground truth stored with demonstrations (training supervision, never a policy input) -------
+LABELS = "labels"  #: root of the simulator's ground truth in a demonstration (HDF5 ``/labels``)
+#: float [*B, D]: where the suite's objects are, noise-free, in the suite's tracked layout (the
+#: needle's midpoint, tip and swage; the lesion and the tissue's points): what the tracker would
+#: report without noise, dropouts or latency, recorded at every frame
+OBJECT_LABELS = (LABELS, "objects")
+__all__ += ["LABELS", "OBJECT_LABELS"]
 
 
 def camera_key(camera: str) -> tuple[str, str, str]:

@@ -27,6 +27,7 @@ from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.language import InstructionTokenizer
+from tdhd_rl.modules.localization import localization_errors
 from tdhd_rl.modules.policy import PADDING_MODES
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, make_policy, save_policy
 from tdhd_rl.observation import check_observation_mode
@@ -108,6 +109,7 @@ class Trainer:
         if tracked is not None:
             policy_cfg["tracked_dim"] = tracked.shape[-1]
         self._resolve_object_frame(policy_cfg)
+        self._resolve_localization(policy_cfg)
         if policy_cfg.get("stage_stats") and not policy_cfg.get("stats_instructions"):
             from tdhd_rl.envs.tasks import SUITES
 
@@ -136,6 +138,7 @@ class Trainer:
                 relative_stats=None if not config.relative_tracked else compute_stats(
                     tracked[:, list(config.relative_tracked_dims)]
                     - self.train_set.states()[:, list(config.relative_state_dims)].float()),
+                label_stats=compute_stats(self.train_set.object_labels().float()) if config.localization else None,
                 tokenizer=InstructionTokenizer(texts),
                 seed=cfg["seed"],
             )
@@ -198,6 +201,25 @@ class Trainer:
             state, tracked = suite.relative_dims()
             policy_cfg["relative_state_dims"], policy_cfg["relative_tracked_dims"] = list(state), list(tracked)
 
+    def _resolve_localization(self, policy_cfg: dict) -> None:
+        """A localization head (``policy.localization_weight > 0``) predicts the demonstrations'
+        object labels: its ``localization_dim`` is theirs."""
+        if not float(policy_cfg.get("localization_weight") or 0) > 0:
+            return
+        label_dim = self.train_set.label_dim
+        if label_dim is None:
+            raise ValueError(
+                f"policy.localization_weight={policy_cfg['localization_weight']} trains on the object labels "
+                f"{keys.OBJECT_LABELS}, but the demonstrations in {self.cfg['data_dir']} have none (/labels/objects): "
+                f"they were collected before the labels were stored. Re-collect them (python -m tdhd_rl.collect) or set "
+                f"policy.localization_weight=0."
+            )
+        given = policy_cfg.get("localization_dim")
+        if given is not None and given != label_dim:
+            raise ValueError(f"policy.localization_dim={given} but the labels in {self.cfg['data_dir']} have {label_dim} dims: "
+                             f"leave policy.localization_dim null (it is taken from the dataset).")
+        policy_cfg["localization_dim"] = label_dim
+
     # -- checkpoints --------------------------------------------------------------------------
     def _state(self) -> dict:
         # CPU tensors: a checkpoint written on a GPU resumes (and its policy loads) on a CPU
@@ -249,14 +271,40 @@ class Trainer:
 
     @torch.no_grad()
     def validation_loss(self) -> float | None:
+        """The EMA policy's flow-matching loss on the test episodes (None without any)."""
+        metrics = self.validation()
+        return None if metrics is None else metrics["val_loss"]
+
+    @torch.no_grad()
+    def validation(self) -> dict | None:
+        """``val_loss``: the EMA policy's flow-matching loss on the test episodes; with a
+        localization head also ``val_localization_mm/<camera>``: the median error [mm] of each
+        view's estimate of the suite's first tracked point (the needle midpoint, the lesion
+        point). None without test episodes."""
         if self.test_set is None:
             return None
         loss = FlowMatchingLoss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
-        total, count = 0.0, 0
+        head = self.ema.encoder.localization_head
+        total, count, errors = 0.0, 0, []
         for batch in self.test_set.batches(self.cfg["batch_size"]):
-            total += loss(batch.to(self.device, non_blocking=True))["loss"].item() * batch.shape[0]
+            out = loss(batch.to(self.device, non_blocking=True))
+            total += out.get("loss_flow", out["loss"]).item() * batch.shape[0]
             count += batch.shape[0]
-        return total / count
+            if head is not None:
+                layout = self._layout()
+                errors.append(localization_errors(head, out["localization_prediction"], batch.get(keys.OBJECT_LABELS).to(self.device),
+                                                  layout)[layout[0][0]])
+        metrics = {"val_loss": total / count}
+        if errors:
+            err = torch.cat(errors).cpu() * 1000.0  # [N, V] mm
+            for v, cam in enumerate(self.policy.config.cameras):
+                metrics[f"val_localization_mm/{cam}"] = float(err[:, v].median())
+        return metrics
+
+    def _layout(self) -> tuple:
+        from tdhd_rl.envs.tasks import SUITES
+
+        return tuple(tuple(e) for e in SUITES[self.cfg["suite"]].tracked_layout)
 
     def run(self, until: int | None = None) -> dict:
         """Train to ``cfg["steps"]`` (or stop early at step ``until``, as an interruption would)."""
@@ -271,7 +319,8 @@ class Trainer:
             for cam in keys.CAMERAS:
                 if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
                     batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
-            loss = self.loss(batch.to(self.device, non_blocking=True))["loss"]
+            out = self.loss(batch.to(self.device, non_blocking=True))
+            loss = out["loss"]
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), 1.0)
@@ -280,15 +329,18 @@ class Trainer:
             self.step += 1
             bar.update()
             last = {"loss": loss.item(), "grad_norm": float(grad_norm), "lr": self._lr()}
+            for term in ("loss_flow", "loss_localization"):  # the two terms of a localization run
+                if term in out.keys():
+                    last[term] = out[term].item()
             if self.step % cfg["log_every"] == 0 or self.step == cfg["steps"]:
                 for k, v in last.items():
                     self.logger.log_scalar(k, v, step=self.step)
                 bar.set_postfix(loss=f"{last['loss']:.4f}")
             if self.step % cfg["eval_every"] == 0 or self.step == cfg["steps"]:
-                val = self.validation_loss()
-                if val is not None:
-                    last["val_loss"] = val
-                    self.logger.log_scalar("val_loss", val, step=self.step)
+                metrics = self.validation()
+                for name, value in (metrics or {}).items():
+                    last[name] = value
+                    self.logger.log_scalar(name, value, step=self.step)
             if self.step % cfg["ckpt_every"] == 0 or self.step == cfg["steps"]:
                 self.save()
         bar.close()

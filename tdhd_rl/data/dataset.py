@@ -72,6 +72,8 @@ class EpisodeDataset:
         tracked_dim: D of ``keys.TRACKED`` when the samples carry it, else None.
         tracked_layout: ``((name, size), ...)`` of ``keys.TRACKED`` as the files record it
             (the suite's ``tracked_layout``), or None.
+        label_dim: D of ``keys.OBJECT_LABELS`` when every episode records them (they are then
+            carried in every mode), else None.
     """
 
     def __init__(self, files, horizon: int, *, observation: str = "image", storage: str | Path = "memory", stride: int = 1):
@@ -119,7 +121,11 @@ class EpisodeDataset:
                 if tracked:
                     raise
         carry = self.tracked_dim is not None
-        keep = [*(_CAMERA_KEYS if images else []), keys.STATE, *((keys.TRACKED, keys.TRACKED_VALID) if carry else ())]
+        # the object labels (localization supervision) ride along where every episode has them
+        labelled = all(keys.OBJECT_LABELS in ep.keys(True, True) for _, ep in episodes)
+        self.label_dim = int(episodes[0][1].get(keys.OBJECT_LABELS).shape[-1]) if labelled else None
+        keep = [*(_CAMERA_KEYS if images else []), keys.STATE, *((keys.TRACKED, keys.TRACKED_VALID) if carry else ()),
+                *((keys.OBJECT_LABELS,) if labelled else ())]
         chunker = ActionChunkTransform(chunk_size=horizon)
         self.instructions: list[str] = []
         parts = []
@@ -174,6 +180,15 @@ class EpisodeDataset:
             raise ValueError(f"EpisodeDataset(observation={self.observation!r}): the samples carry no {keys.TRACKED}.")
         data = self.buffer[:]
         return data[keys.TRACKED][data[keys.TRACKED_VALID].reshape(-1)]
+
+    def object_labels(self) -> torch.Tensor:
+        """Every sample's object labels ``[N, D]`` (``keys.OBJECT_LABELS``), for their statistics."""
+        if self.label_dim is None:
+            raise ValueError(
+                f"EpisodeDataset: the samples carry no {keys.OBJECT_LABELS} (/labels/objects): the demonstrations were "
+                f"recorded before the labels were stored. Re-collect them (python -m tdhd_rl.collect)."
+            )
+        return self.buffer[:][keys.OBJECT_LABELS]
 
     def with_text(self, batch: TensorDict) -> TensorDict:
         """Attach the instruction strings the policy reads to a sampled batch."""

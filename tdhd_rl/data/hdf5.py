@@ -8,6 +8,8 @@ Layout (``T`` steps; observation ``t`` precedes action ``t``, as in ALOHA's reco
 /observations/depth/exterior (T, H, W) float32 [m]          -- extras of this project below
 /observations/tracked        (T, D) float32: the tracker's report (the suite's tracked_layout; state modes)
 /observations/tracked_valid  (T,) bool: whether the tracker's last refresh reported
+/labels/objects              (T, D) float32: where the objects are, noise-free, in the tracked layout
+                             (the simulator's ground truth for localization supervision; sim only)
 /observations/state          (T, 28) float32 (tdhd_rl.envs.STATE_LAYOUT)
 /observations/tcp_pose       (T, 12) float32
 /observations/instrument     (T, 4) float32: the four instrument motor readings
@@ -83,11 +85,14 @@ def episode_from_rollout(rollout: TensorDict, stages: tuple[str, ...]) -> dict:
     # what the env's observation mode carried: the views, the tracked state, or both
     images = "image" in obs.keys()
     tracked = keys.TRACKED[1] in obs.keys()
+    truth = rollout.get((keys.PRIVILEGED, "tracked"), None)
     return {
         "images": {cam: obs["image", cam].permute(0, 2, 3, 1).contiguous().numpy() for cam in keys.CAMERAS} if images else None,
         "depth": obs["depth", keys.EXTERIOR][:, 0].numpy().astype(np.float32) if images else None,
         "tracked": obs[keys.TRACKED[1]].numpy().astype(np.float32) if tracked else None,
         "tracked_valid": obs[keys.TRACKED_VALID[1]].reshape(-1).numpy().astype(bool) if tracked else None,
+        # the privileged env's noise-free tracked state (state modes; a collection always has one)
+        "labels": None if truth is None else truth.numpy().astype(np.float32),
         "qpos": _qpos(joint_pos, instrument),
         "state": obs["state"].numpy().astype(np.float32),
         "tcp_pose": obs["tcp_pose"].numpy().astype(np.float32),
@@ -125,6 +130,8 @@ def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 
             obs.create_dataset("tracked_valid", data=np.asarray(episode["tracked_valid"], dtype=bool).reshape(T))
         for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
             obs.create_dataset(name, data=episode[name])
+        if episode.get("labels") is not None:
+            f.create_dataset(f"{keys.OBJECT_LABELS[0]}/{keys.OBJECT_LABELS[1]}", data=np.asarray(episode["labels"], dtype=np.float32))
         f.create_dataset("action", data=episode["action"])
         if episode.get("applied_action") is not None:
             f.create_dataset("applied_action", data=episode["applied_action"])
@@ -178,6 +185,9 @@ def read_episode(path: str | Path, *, images: bool = True) -> TensorDict:
             if "tracked" in obs:
                 td[keys.TRACKED] = torch.from_numpy(obs["tracked"][()])
                 td[keys.TRACKED_VALID] = torch.from_numpy(obs["tracked_valid"][()]).unsqueeze(-1)
+            labels = f.get(f"{keys.OBJECT_LABELS[0]}/{keys.OBJECT_LABELS[1]}")
+            if labels is not None:
+                td[keys.OBJECT_LABELS] = torch.from_numpy(labels[()])
             for name, key in (("state", keys.STATE), ("tcp_pose", keys.TCP_POSE), ("instrument", keys.INSTRUMENT), ("stage", keys.STAGE)):
                 td[key] = torch.from_numpy(obs[name][()])
             td[(keys.OBSERVATION, "qpos")] = torch.from_numpy(obs["qpos"][()])

@@ -96,6 +96,16 @@ class PolicyConfig:
     #: ``(x_tau - A_hat) / tau``: the same flow and Euler loop, trained with the loss on ``A_hat``
     #: (docs/policy.md, "Sample prediction")
     prediction: str = "velocity"
+    #: the localization head (docs/policy.md, "Localization supervision"): weight of its loss
+    #: next to the flow-matching loss (0: no head). It reads each view's spatial-softmax
+    #: keypoints (``keypoints_per_view > 0``) and the proprioception and predicts where the
+    #: suite's objects are (``("labels", "objects")``, recorded with the demonstrations), so the
+    #: keypoints the prefix encoder feeds the transformer are trained to locate them. Training
+    #: only: inference never calls the head
+    localization_weight: float = 0.0
+    #: D of ``("labels", "objects")`` (python -m tdhd_rl.train takes it from the dataset when None)
+    localization_dim: int | None = None
+    localization_hidden: int = 128  #: hidden width of the head's per-view MLP
     extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
 
     def __post_init__(self):
@@ -162,6 +172,33 @@ class PolicyConfig:
             raise ValueError(f"image_size {self.image_size} is too small for {len(self.stem_channels)} stride-2 convs.")
         if not self.eps > 0:
             raise ValueError(f"eps must be positive, got {self.eps!r}.")
+        self._check_localization()
+
+    def _check_localization(self) -> None:
+        weight = self.localization_weight
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
+            raise ValueError(f"localization_weight must be a finite number >= 0, got {weight!r}.")
+        self.localization_weight = float(weight)
+        if not self.localization:
+            if self.localization_dim is not None:
+                raise ValueError(f"localization_dim={self.localization_dim!r} is only read with localization_weight > 0.")
+            return
+        if not self.reads_image or self.keypoints_per_view < 1:
+            raise ValueError(
+                f"localization_weight={weight} trains a head on the views' spatial-softmax keypoints: it needs "
+                f"'image' in the observation mode (got {self.observation!r}) and keypoints_per_view >= 1 (got "
+                f"{self.keypoints_per_view})."
+            )
+        for name in ("localization_dim", "localization_hidden"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"localization_weight > 0 needs {name}, a positive integer (python -m tdhd_rl.train "
+                                 f"takes localization_dim from the dataset's {keys.OBJECT_LABELS}), got {value!r}.")
+
+    @property
+    def localization(self) -> bool:
+        """Whether the policy has a localization head (``localization_weight > 0``)."""
+        return self.localization_weight > 0
 
     def _check_relative(self) -> None:
         if not self.relative_tracked:

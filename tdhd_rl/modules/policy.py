@@ -14,6 +14,7 @@ from tdhd_rl import keys
 from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
+from tdhd_rl.modules.localization import localization_loss
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer, stats_group
 from tdhd_rl.modules.prefix_encoder import PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler
@@ -155,6 +156,7 @@ def make_policy(
     state_stats: dict | None = None,
     tracked_stats: dict | None = None,
     relative_stats: dict | None = None,
+    label_stats: dict | None = None,
     tokenizer: InstructionTokenizer | None = None,
     seed: int | None = None,
     pretrained_stem: nn.Module | None = None,
@@ -162,7 +164,8 @@ def make_policy(
     """Build the policy. ``config`` may be a :class:`PolicyConfig` or a dict of its fields (a
     Hydra ``conf/policy/*.yaml``). Statistics default to identity normalization;
     ``tracked_stats`` (of ``("observation", "tracked")``) only with "state" in
-    ``config.observation``. ``tokenizer``
+    ``config.observation``; ``label_stats`` (of ``("labels", "objects")``) only with a
+    localization head (``config.localization_weight > 0``). ``tokenizer``
     (required) is the vocabulary of the instructions the policy will read: it is part of the
     policy (a checkpoint stores it; training builds it from the demonstrations' instructions),
     so the policy never embeds ids from another vocabulary. For the task suites:
@@ -192,8 +195,11 @@ def make_policy(
         raise ValueError("relative_stats given but the config has relative_tracked=False.")
     relative_norm = (Normalizer(len(config.relative_state_dims), config.normalization, relative_stats)
                      if config.relative_tracked else None)
+    if label_stats is not None and not config.localization:
+        raise ValueError("label_stats given but the config has no localization head (localization_weight = 0).")
+    label_norm = Normalizer(config.localization_dim, config.normalization, label_stats) if config.localization else None
     encoder = PrefixEncoder(config, tokenizer, state_norm, tracked_normalizer=tracked_norm,
-                            relative_normalizer=relative_norm, pretrained_stem=pretrained_stem)
+                            relative_normalizer=relative_norm, label_normalizer=label_norm, pretrained_stem=pretrained_stem)
     generator = torch.Generator()
     if seed is not None:
         generator.manual_seed(seed)
@@ -217,6 +223,13 @@ class FlowMatchingLoss(nn.Module):
     Reads the observation keys, ``("vla_action", "chunk")`` (unnormalized target actions
     ``[B, H, A]``) and optionally ``"action_is_pad"`` ``[B, H]``; returns ``TensorDict(loss=...)``.
 
+    A policy with a localization head (``config.localization_weight > 0``) also reads
+    ``("labels", "objects")`` ``[B, D]``; its loss is ``flow + localization_weight *
+    localization`` (:func:`~tdhd_rl.modules.localization.localization_loss`), and the output
+    carries both terms (``loss_flow``, ``loss_localization``) and each view's estimate
+    (``localization_prediction``, ``[B, V, D]``, normalized; ``localization_errors`` turns it
+    into errors per labelled entry).
+
     ``padding="hold"`` trains the padded steps too, with the held last action as their target
     (Diffusion Policy's edge padding): at inference every chunk step is sampled, and a step the
     loss never saw is unconstrained, yet the valid steps attend to it. With episodes not much
@@ -235,7 +248,8 @@ class FlowMatchingLoss(nn.Module):
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         policy = self.policy
-        td = policy.encoder(batch.select(*policy.encoder.in_keys, strict=False).copy())
+        head = policy.encoder.localization_head
+        td = policy.encoder(batch.select(*policy.encoder.in_keys, strict=False).copy(), keypoints=head is not None)
         chunk = policy.action_frame.to_delta(batch.get(keys.CHUNK).float(), batch.get(keys.STATE, None),
                                              batch.get(keys.TRACKED, None))
         group = stats_group(batch, policy.config.stats_instructions, where="FlowMatchingLoss")
@@ -264,7 +278,21 @@ class FlowMatchingLoss(nn.Module):
         goal = target if policy.config.prediction == "sample" else noise - target
         err = (out - goal).pow(2).mean(-1).squeeze(1)  # [B, H]
         loss = (err * valid).sum() / valid.sum().clamp_min(1)
-        return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
+        if head is None:
+            return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
+        labels = batch.get(keys.OBJECT_LABELS, None)
+        if labels is None:
+            raise KeyError(
+                f"the policy has a localization head (localization_weight={policy.config.localization_weight}) but the "
+                f"batch has no {keys.OBJECT_LABELS}: train on demonstrations that record them (python -m tdhd_rl.collect "
+                f"stores /labels/objects) or set policy.localization_weight=0."
+            )
+        prediction = head(td.get(keys.KEYPOINTS), td.get(keys.NORM_STATE))
+        loc = localization_loss(head, prediction, labels)
+        return TensorDict({
+            "loss": loss + policy.config.localization_weight * loc, "loss_flow": loss.detach(), "loss_localization": loc.detach(),
+            "step_error": err.detach(), "localization_prediction": prediction.detach(),
+        }, batch_size=[])
 
 
 # -- checkpoints ------------------------------------------------------------------------------------
@@ -284,6 +312,7 @@ def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | N
         "state_stats": on_cpu(policy.encoder.state_normalizer.stats()),
         "tracked_stats": None if policy.encoder.tracked_normalizer is None else on_cpu(policy.encoder.tracked_normalizer.stats()),
         "relative_stats": None if policy.encoder.relative_normalizer is None else on_cpu(policy.encoder.relative_normalizer.stats()),
+        "label_stats": None if policy.encoder.localization_head is None else on_cpu(policy.encoder.localization_head.normalizer.stats()),
         "state_dict": on_cpu(policy.state_dict()),
         "extra": extra or {},
     }
@@ -303,7 +332,7 @@ def load_policy(path: str | Path, *, pretrained_stem: nn.Module | None = None) -
     policy = make_policy(
         PolicyConfig(**payload["config"]), action_stats=payload["action_stats"],
         state_stats=payload["state_stats"], tracked_stats=payload.get("tracked_stats"),
-        relative_stats=payload.get("relative_stats"), tokenizer=tokenizer,
+        relative_stats=payload.get("relative_stats"), label_stats=payload.get("label_stats"), tokenizer=tokenizer,
         pretrained_stem=pretrained_stem,
     )
     policy.load_state_dict(payload["state_dict"])

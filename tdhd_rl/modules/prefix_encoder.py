@@ -12,6 +12,7 @@ from tdhd_rl import keys
 from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import EncoderLayer, PrefixKV
+from tdhd_rl.modules.localization import LocalizationHead
 from tdhd_rl.modules.normalization import Normalizer
 
 __all__ = ["ConvStem", "SpatialSoftmax", "PrefixEncoder", "TrackedStateTokens", "instruction_texts"]
@@ -58,11 +59,17 @@ class ConvStem(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """uint8 ``[N, 3, H, W]`` -> ``[N, tokens + keypoints, width]``."""
+        return self.encode(image)[0]
+
+    def encode(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The tokens and the spatial-softmax keypoints ``[N, keypoints, 2]`` they embed (None
+        without keypoints)."""
         x = self.body(image.float() / 127.5 - 1.0)
         tokens = self.proj(self.pool(x).flatten(2).transpose(1, 2))
         if self.keypoints is None:
-            return tokens
-        return torch.cat([tokens, self.kp_proj(self.keypoints(x)) + self.kp_embed], dim=1)
+            return tokens, None
+        points = self.keypoints(x)
+        return torch.cat([tokens, self.kp_proj(points) + self.kp_embed], dim=1), points
 
 
 class TrackedStateTokens(nn.Module):
@@ -138,6 +145,7 @@ class PrefixEncoder(TensorDictModuleBase):
         *,
         tracked_normalizer: Normalizer | None = None,
         relative_normalizer: Normalizer | None = None,
+        label_normalizer: Normalizer | None = None,
         pretrained_stem: nn.Module | None = None,
     ):
         super().__init__()
@@ -190,6 +198,19 @@ class PrefixEncoder(TensorDictModuleBase):
             raise ValueError("relative_normalizer given but the config has relative_tracked=False.")
         else:
             self.relative_normalizer, self.relative_embed = None, None
+        if cfg.localization:
+            if pretrained_stem is not None:
+                raise ValueError("localization_weight > 0 trains the conv stem's keypoints; a pretrained_stem has none.")
+            label_normalizer = label_normalizer or Normalizer(cfg.localization_dim, cfg.normalization)
+            if label_normalizer.mean.shape != (cfg.localization_dim,):
+                raise ValueError(f"label_normalizer has {label_normalizer.mean.shape[0]} dims, localization_dim is {cfg.localization_dim}.")
+            #: training only (docs/policy.md, "Localization supervision"): FlowMatchingLoss calls it
+            self.localization_head = LocalizationHead(len(cfg.cameras), cfg.keypoints_per_view, cfg.state_dim,
+                                                      cfg.localization_dim, cfg.localization_hidden, label_normalizer)
+        elif label_normalizer is not None:
+            raise ValueError("label_normalizer given but the config has no localization head (localization_weight = 0).")
+        else:
+            self.localization_head = None
 
     @property
     def num_prefix_tokens(self) -> int:
@@ -199,7 +220,7 @@ class PrefixEncoder(TensorDictModuleBase):
         return (len(cfg.cameras) * self.image_tokens * cfg.reads_image + cfg.max_text_tokens + cfg.tracked_tokens
                 + cfg.relative_tokens                + (cfg.state_dim if cfg.variant == "pi05" else 0))
 
-    def _images(self, tensordict: TensorDictBase, batch: int) -> torch.Tensor:
+    def _images(self, tensordict: TensorDictBase, batch: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         cfg, views = self.config, []
         for cam in cfg.cameras:
             image = tensordict.get(keys.camera_key(cam), None)
@@ -215,8 +236,13 @@ class PrefixEncoder(TensorDictModuleBase):
                 raise TypeError(f"camera {cam!r}: expected uint8 images, got {image.dtype}.")
             views.append(image)
         images = torch.stack(views, dim=1)  # [N, V, 3, H, W]
-        tokens = self.stem(images.flatten(0, 1)).unflatten(0, (batch, len(cfg.cameras)))
-        return (tokens + self.view_embed).flatten(1, 2)
+        if isinstance(self.stem, ConvStem):
+            tokens, points = self.stem.encode(images.flatten(0, 1))
+        else:  # a pretrained stem: tokens only
+            tokens, points = self.stem(images.flatten(0, 1)), None
+        tokens = tokens.unflatten(0, (batch, len(cfg.cameras)))
+        points = None if points is None else points.unflatten(0, (batch, len(cfg.cameras)))
+        return (tokens + self.view_embed).flatten(1, 2), points
 
     def _tracked(self, tensordict: TensorDictBase, state: torch.Tensor) -> torch.Tensor:
         """The tracked tokens (and the relative geometry tokens, ``config.relative_tracked``)."""
@@ -235,8 +261,13 @@ class PrefixEncoder(TensorDictModuleBase):
             tokens = torch.cat([tokens, self.relative_embed(self.relative_normalizer.normalize(relative), valid)], dim=1)
         return tokens
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def forward(self, tensordict: TensorDictBase, *, keypoints: bool = False) -> TensorDictBase:
+        """Write the prefix KV cache, its mask and the normalized state; with ``keypoints=True``
+        also each view's spatial-softmax keypoints at ``("policy", "keypoints")`` (what the
+        localization loss reads; needs ``keypoints_per_view > 0`` and the conv stem)."""
         cfg = self.config
+        if keypoints and not (cfg.reads_image and cfg.keypoints_per_view and isinstance(self.stem, ConvStem)):
+            raise ValueError("PrefixEncoder(keypoints=True) needs the views, keypoints_per_view > 0 and the conv stem.")
         batch_shape = tensordict.batch_size
         state = tensordict.get(keys.STATE).reshape(-1, cfg.state_dim).float()
         n = state.shape[0]
@@ -246,8 +277,10 @@ class PrefixEncoder(TensorDictModuleBase):
         ids = torch.stack([torch.from_numpy(self.tokenizer.encode(t, strict=True)) for t in texts]).to(state.device)
         ids = ids[:, : cfg.max_text_tokens]
         parts, masks = [], []
+        points = None
         if cfg.reads_image:
-            parts.append(self._images(tensordict, n))
+            image_tokens, points = self._images(tensordict, n)
+            parts.append(image_tokens)
             masks.append(torch.ones(n, len(cfg.cameras) * self.image_tokens, dtype=torch.bool, device=state.device))
         parts.append(self.text_embed(ids) + self.text_pos[: ids.shape[1]])
         masks.append(ids != 0)
@@ -271,4 +304,6 @@ class PrefixEncoder(TensorDictModuleBase):
         tensordict.set(keys.KV_CACHE, kv.reshape(*batch_shape, *kv.shape[1:]))
         tensordict.set(keys.PREFIX_MASK, mask.reshape(*batch_shape, mask.shape[-1]))
         tensordict.set(keys.NORM_STATE, norm_state.reshape(*batch_shape, cfg.state_dim))
+        if keypoints:
+            tensordict.set(keys.KEYPOINTS, points.reshape(*batch_shape, *points.shape[1:]))
         return tensordict
