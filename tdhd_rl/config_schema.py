@@ -266,6 +266,10 @@ class TrainConfig:
     log_every: int = 50
     logger: str = "csv"
     augment_shift: int = 4
+    #: the cameras the random shift applies to (None: every camera). A wrist camera moves with
+    #: the jaws, so a shift of its image moves the target against them (4 px is 2 mm at the
+    #: reach: scripts/view_resolution.py); the exterior view's shift moves both alike
+    augment_cameras: Optional[List[str]] = None
     padding: str = "mask"
     balance: str = "none"
     stride: int = 1
@@ -281,6 +285,13 @@ class TrainConfig:
         _at_least("warmup_steps", self.warmup_steps, 0)
         if self.augment_shift < 0:
             raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {self.augment_shift!r}.")
+        if self.augment_cameras is not None:
+            from tdhd_rl import keys
+
+            unknown = [c for c in self.augment_cameras if c not in keys.CAMERAS]
+            if unknown:
+                raise ValueError(f"augment_cameras: unknown camera(s) {unknown}; the cameras are {list(keys.CAMERAS)} "
+                                 f"(null: every camera).")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}.")
         if not self.lr > 0:

@@ -316,7 +316,8 @@ class Trainer:
             for group in self.optim.param_groups:
                 group["lr"] = self._lr()
             batch = self.train_set.sample(cfg["batch_size"], generator=self.data_gen, balance=cfg.get("balance", "none"))
-            for cam in keys.CAMERAS:
+            shifted = cfg.get("augment_cameras")
+            for cam in keys.CAMERAS if shifted is None else shifted:
                 if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
                     batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
             out = self.loss(batch.to(self.device, non_blocking=True))

@@ -198,3 +198,25 @@ def test_chunk_mlp_probe_sample_head_lands_on_its_last_prediction():
         z = z - (z - model.head(x, z, tau)) / tau / script.NUM_STEPS
     last = model.head(x, z, torch.tensor(1.0 / script.NUM_STEPS))  # the last step from tau = 1/N lands on it
     torch.testing.assert_close(out, last, rtol=1e-4, atol=1e-5)
+
+
+def test_view_resolution_puts_the_precision_in_the_left_wrist_at_the_reach(tmp_path, capsys):
+    import json
+    import math
+
+    script = load_script("view_resolution")
+    out = tmp_path / "views.json"
+    result = script.main(["--suite", "needle", "--episodes", "2", "--sizes", "64", "128", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    table = result["table"]
+    ext, wrist = table["reach/exterior"], table["reach/left_wrist"]
+    assert ext["in_view"] == 1.0 and wrist["in_view"] == 1.0 and wrist["episodes"] == 2
+    # the left wrist camera is close to the needle when its jaws reach it: finer than the exterior view
+    assert wrist["depth_m"] < 0.5 * ext["depth_m"]
+    expected = 2 * ext["depth_m"] * math.tan(math.radians(result["fov_deg"]) / 2) / 64 * 1000
+    assert ext["mm_per_px@64"] == pytest.approx(expected)
+    assert ext["mm_per_px@128"] == pytest.approx(expected / 2)
+    assert wrist["px_per_2mm@64"] > 1 > ext["px_per_2mm@64"]
+    assert "reach/left_wrist" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        script.main(["--episodes", "0"])

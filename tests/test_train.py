@@ -244,3 +244,17 @@ def test_random_shift_moves_each_image_within_the_pad():
     assert random_shift(images, 0, torch.Generator()) is images
     with pytest.raises(ValueError, match="augment_shift must be a non-negative integer"):
         Trainer(cfg("unused", "unused", augment_shift=-1))
+
+
+def test_augment_cameras_shift_only_the_views_named(data_dir, tmp_path):
+    with pytest.raises(ValueError, match=r"augment_cameras: unknown camera\(s\) \['wrist'\]"):
+        Trainer(cfg(data_dir, tmp_path / "bad", augment_cameras=["wrist"]))
+    trainer = Trainer(cfg(data_dir, tmp_path / "run", steps=1, augment_shift=2, augment_cameras=[keys.EXTERIOR]))
+    seen, forward = [], trainer.loss.forward
+    trainer.loss.forward = lambda batch: (seen.append(batch.clone()), forward(batch))[1]
+    trainer.run()
+    # the same draw as the run's first batch, unaugmented
+    plain = trainer.train_set.sample(8, generator=torch.Generator().manual_seed(0))
+    for cam in (keys.LEFT_WRIST, keys.RIGHT_WRIST):
+        assert torch.equal(seen[0][keys.camera_key(cam)], plain[keys.camera_key(cam)])
+    assert not torch.equal(seen[0][keys.camera_key(keys.EXTERIOR)], plain[keys.camera_key(keys.EXTERIOR)])
