@@ -2,6 +2,13 @@
 
     python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2] [--device cuda]
     python benchmarks/policy_latency.py --policy pi0_state [--tracked-dim 9]   # a conf/policy/*.yaml
+    python benchmarks/policy_latency.py --families flow rdt octo              # the families side by side
+
+``--families`` times each policy family (``PolicyConfig.family``: flow matching, the RDT-style and
+the Octo-style diffusion baselines, DDIM with as many steps as the flow's Euler loop) on the same
+base config, K = 1 and K = 2, all interleaved: every repeat times one call of each (family, K),
+the order rotated by one each repeat; per family the median ms of each K and the median of the
+per-repeat ratios K2 / K1.
 
 (a) one sample (K = 1) and (b) the TDHD pair (K = 2, one batch, shared prefix cache) are timed
 interleaved: each repeat times one call of each, in alternating order, so that the machine's
@@ -88,6 +95,56 @@ def policy_config(name: str) -> dict:
         return dict(compose(overrides=[f"+policy={name}"]).policy)
 
 
+def policy_input(obs, policy):
+    """An env observation reduced to what ``policy`` reads (a random tracked state where the env
+    publishes none and the policy reads one)."""
+    cfg = policy.config
+    obs = obs.select(*policy.in_keys, strict=False)
+    if cfg.reads_state and keys.TRACKED not in obs.keys(True, True):
+        obs[keys.TRACKED] = torch.randn(cfg.tracked_dim, generator=torch.Generator().manual_seed(0)) * 0.02
+        obs[keys.TRACKED_VALID] = torch.ones(1, dtype=torch.bool)
+    return obs
+
+
+def compare_families(args, overrides: dict, tokenizer, device, sync, argv) -> dict:
+    """K = 1 and K = 2 of every family in ``args.families``, interleaved (see the module docstring)."""
+    calls, policies = {}, {}
+    for family in args.families:
+        for k in (1, 2):
+            policy = make_policy({**overrides, "family": family, "num_samples": k}, tokenizer=tokenizer, seed=0).eval()
+            policies[family, k] = policy.to(device)
+    cfg = policies[args.families[0], 1].config
+    env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
+    reset = env.reset()
+    env.close()
+    for key, policy in policies.items():
+        obs = policy_input(reset, policy).to(device)
+        calls[key] = (lambda p=policy, o=obs: p(o.clone()))
+    order = list(calls)
+    times = {key: [] for key in order}
+    with torch.inference_mode():
+        for _ in range(WARMUP):
+            for fn in calls.values():
+                fn()
+        sync()
+        for i in range(args.repeats):
+            for key in order[i % len(order):] + order[: i % len(order)]:
+                times[key].append(elapsed_s(calls[key], sync))
+    print(f"command: {' '.join([os.path.basename(sys.argv[0]), *(argv if argv is not None else sys.argv[1:])])}")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} cpus, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"base: {cfg.variant}, observation {cfg.observation}, H={cfg.horizon}, {cfg.num_steps} integration steps "
+          f"(Euler or DDIM), {args.repeats} interleaved repeats")
+    print(f"{'family':8} {'denoiser params':>16} {'K=1 ms':>8} {'K=2 ms':>8} {'K2/K1':>7}")
+    out = {}
+    for family in args.families:
+        one, two = times[family, 1], times[family, 2]
+        ratio = statistics.median(b / a for a, b in zip(one, two))
+        params = sum(p.numel() for p in policies[family, 1].sampler.parameters())
+        out[family] = {"K1": 1e3 * statistics.median(one), "K2": 1e3 * statistics.median(two), "K2/K1": ratio}
+        print(f"{family:8} {params / 1e6:14.2f} M {out[family]['K1']:8.2f} {out[family]['K2']:8.2f} {ratio:7.3f}")
+    return out
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variant", choices=["pi0", "pi05"], default=None,
@@ -100,6 +157,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the config's)")
     parser.add_argument("--device", default="cpu", help="where the policy runs: cpu or cuda (cuda:0)")
+    parser.add_argument("--families", nargs="+", default=None, choices=["flow", "rdt", "octo"],
+                        help="time these policy families side by side instead (same base config)")
     args = parser.parse_args(argv)
     from tdhd_rl.config_schema import check_device
 
@@ -115,6 +174,8 @@ def main(argv=None) -> dict:
     if args.num_steps:
         overrides["num_steps"] = args.num_steps
     tokenizer = InstructionTokenizer(instructions())
+    if args.families:
+        return compare_families(args, overrides, tokenizer, device, sync, argv)
     single = make_policy({**overrides, "num_samples": 1}, tokenizer=tokenizer, seed=0).eval()
     pair = make_policy({**overrides, "num_samples": 2}, tokenizer=tokenizer, seed=0).eval()
     pair.load_state_dict(single.state_dict())
@@ -123,11 +184,7 @@ def main(argv=None) -> dict:
     env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
     obs = env.reset()
     env.close()
-    obs = obs.select(*single.in_keys, strict=False)
-    if cfg.reads_state and keys.TRACKED not in obs.keys(True, True):
-        obs[keys.TRACKED] = torch.randn(cfg.tracked_dim, generator=torch.Generator().manual_seed(0)) * 0.02
-        obs[keys.TRACKED_VALID] = torch.ones(1, dtype=torch.bool)
-    obs = obs.to(device)
+    obs = policy_input(obs, single).to(device)
 
     with torch.inference_mode():
         a, b, ratio = interleaved_ms(lambda: single(obs.clone()), lambda: pair(obs.clone()), args.repeats, sync)

@@ -28,8 +28,8 @@ from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.language import InstructionTokenizer
 from tdhd_rl.modules.localization import localization_errors
-from tdhd_rl.modules.policy import PADDING_MODES
-from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, make_policy, save_policy
+from tdhd_rl.modules.policy import PADDING_MODES, make_loss
+from tdhd_rl.modules import ActionFrame, PolicyConfig, compute_stats, make_policy, save_policy
 from tdhd_rl.observation import check_observation_mode
 
 log = logging.getLogger(__name__)
@@ -146,7 +146,7 @@ class Trainer:
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         self.data_gen = torch.Generator().manual_seed(cfg["seed"])
-        self.loss = FlowMatchingLoss(self.policy, padding=cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(cfg["seed"] + 1))
+        self.loss = make_loss(self.policy, padding=cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(cfg["seed"] + 1))
         self.step = 0
         if cfg["resume"] and (self.out / CHECKPOINT).exists():
             self._load()
@@ -283,7 +283,7 @@ class Trainer:
         point). None without test episodes."""
         if self.test_set is None:
             return None
-        loss = FlowMatchingLoss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
+        loss = make_loss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
         head = self.ema.encoder.localization_head
         total, count, errors = 0.0, 0, []
         for batch in self.test_set.batches(self.cfg["batch_size"]):

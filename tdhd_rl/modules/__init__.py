@@ -9,7 +9,7 @@
 from tdhd_rl.modules.action_expert import ActionExpert
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer, compute_stats
-from tdhd_rl.modules.policy import FlowMatchingLoss, FlowMatchingPolicy, checkpoint_config, load_policy, make_policy, save_policy
+from tdhd_rl.modules.policy import FlowMatchingLoss, FlowMatchingPolicy, checkpoint_config, load_policy, make_loss, make_policy, save_policy
 from tdhd_rl.modules.prefix_encoder import PrefixEncoder
 from tdhd_rl.modules.sampler import FlowMatchingSampler, euler_integrate
 
@@ -26,6 +26,7 @@ __all__ = [
     "compute_stats",
     "euler_integrate",
     "load_policy",
+    "make_loss",
     "make_policy",
     "save_policy",
 ]

@@ -9,6 +9,8 @@ from tdhd_rl.observation import check_observation_mode, observation_groups
 
 __all__ = ["PREDICTIONS", "PolicyConfig"]
 
+FAMILIES = ("flow", "rdt", "octo")  #: the policy families (PolicyConfig.family)
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")  #: diffusers' beta schedules the diffusion families take
 PREDICTIONS = ("velocity", "sample")  #: what the action expert's head predicts (PolicyConfig.prediction)
 
 
@@ -96,6 +98,18 @@ class PolicyConfig:
     #: ``(x_tau - A_hat) / tau``: the same flow and Euler loop, trained with the loss on ``A_hat``
     #: (docs/policy.md, "Sample prediction")
     prediction: str = "velocity"
+    #: the policy family (docs/policy.md, "Diffusion baselines"): ``"flow"`` (pi0 / pi0.5 flow
+    #: matching, the Euler loop), ``"rdt"`` (RDT-style: the action expert's transformer over the
+    #: chunk tokens, attending to the prefix, trained to predict the DDPM noise and sampled with
+    #: deterministic DDIM) or ``"octo"`` (Octo-style: readout tokens attending to the prefix and
+    #: an MLP diffusion head over the whole chunk, DDPM / DDIM likewise). ``num_steps`` is the
+    #: number of Euler or DDIM steps
+    family: str = "flow"
+    diffusion_timesteps: int = 100  #: rdt, octo: DDPM training timesteps (diffusers' DDPMScheduler)
+    beta_schedule: str = "squaredcos_cap_v2"  #: rdt, octo: diffusers' beta schedule (Diffusion Policy's)
+    readout_tokens: int = 4  #: octo: readout tokens (each attends to the prefix at every layer)
+    octo_hidden: int = 256  #: octo: width of the diffusion head's residual MLP
+    octo_blocks: int = 3  #: octo: residual blocks of the diffusion head (Octo's MLPResNet)
     #: the localization head (docs/policy.md, "Localization supervision"): weight of its loss
     #: next to the flow-matching loss (0: no head). It reads each view's spatial-softmax
     #: keypoints (``keypoints_per_view > 0``) and the proprioception and predicts where the
@@ -132,10 +146,19 @@ class PolicyConfig:
                              f"got observation={self.observation!r}: leave it None.")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}.")
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}.")
+        if self.diffusion:
+            if self.prediction != "velocity":
+                raise ValueError(f"prediction={self.prediction!r} is the flow family's head; family={self.family!r} "
+                                 f"predicts the DDPM noise: leave prediction at its default.")
+            if self.beta_schedule not in BETA_SCHEDULES:
+                raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {self.beta_schedule!r}.")
         if self.normalization not in ("zscore", "quantile"):
             raise ValueError(f"normalization must be 'zscore' or 'quantile', got {self.normalization!r}.")
         for name in ("action_dim", "state_dim", "horizon", "width", "expert_width", "depth", "heads",
-                     "head_dim", "num_steps", "num_samples", "max_text_tokens", "state_bins", "tracked_group"):
+                     "head_dim", "num_steps", "num_samples", "max_text_tokens", "state_bins", "tracked_group",
+                     "diffusion_timesteps", "readout_tokens", "octo_hidden", "octo_blocks"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}.")
@@ -172,6 +195,9 @@ class PolicyConfig:
             raise ValueError(f"image_size {self.image_size} is too small for {len(self.stem_channels)} stride-2 convs.")
         if not self.eps > 0:
             raise ValueError(f"eps must be positive, got {self.eps!r}.")
+        if self.diffusion and self.num_steps > self.diffusion_timesteps:
+            raise ValueError(f"num_steps={self.num_steps} DDIM steps need at least as many DDPM timesteps, got "
+                             f"diffusion_timesteps={self.diffusion_timesteps}.")
         self._check_localization()
 
     def _check_localization(self) -> None:
@@ -194,6 +220,11 @@ class PolicyConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"localization_weight > 0 needs {name}, a positive integer (python -m tdhd_rl.train "
                                  f"takes localization_dim from the dataset's {keys.OBJECT_LABELS}), got {value!r}.")
+
+    @property
+    def diffusion(self) -> bool:
+        """Whether the policy is a diffusion one (``family`` rdt or octo: DDPM training, DDIM sampling)."""
+        return self.family != "flow"
 
     @property
     def localization(self) -> bool:

@@ -203,9 +203,15 @@ def make_policy(
     generator = torch.Generator()
     if seed is not None:
         generator.manual_seed(seed)
-    sampler = FlowMatchingSampler(
-        ActionExpert(config), num_samples=config.num_samples, eps=config.eps, num_steps=config.num_steps, generator=generator
-    )
+    if config.diffusion:  # the paper's diffusion baselines: DDPM-trained, DDIM-sampled (docs/policy.md)
+        from tdhd_rl.modules.diffusion import DDIMSampler, make_denoiser, make_schedulers
+
+        sampler = DDIMSampler(make_denoiser(config), make_schedulers(config)[1], num_samples=config.num_samples,
+                              eps=config.eps, num_steps=config.num_steps, generator=generator)
+    else:
+        sampler = FlowMatchingSampler(
+            ActionExpert(config), num_samples=config.num_samples, eps=config.eps, num_steps=config.num_steps, generator=generator
+        )
     return FlowMatchingPolicy(config, encoder, sampler, action_norm)
 
 
@@ -246,6 +252,23 @@ class FlowMatchingLoss(nn.Module):
         self.time_dist = torch.distributions.Beta(torch.tensor(a), torch.tensor(b))
         self.generator = generator
 
+    def chunk_error(self, td: TensorDictBase, target: torch.Tensor) -> torch.Tensor:
+        """The squared error ``[B, H]`` (mean over action dims) of the family's objective on the
+        normalized target chunks ``[B, 1, H, A]``, given the encoder's output ``td``: here the
+        flow-matching one, at ``tau ~ Beta(a, b) * 0.999 + 0.001``."""
+        policy, n = self.policy, target.shape[0]
+        noise = torch.randn(target.shape, generator=self.generator).to(target)
+        u = torch.rand(n, 1, generator=self.generator)
+        # inverse-CDF draw of Beta(a, 1) keeps the generator in charge when b = 1
+        a, b = policy.config.time_beta
+        tau = (u ** (1.0 / a) if b == 1.0 else self.time_dist.sample((n, 1))).to(target) * 0.999 + 0.001
+        x_tau = tau[..., None, None] * noise + (1 - tau[..., None, None]) * target
+        kv = td.get(keys.KV_CACHE)
+        out = policy.sampler.expert(x_tau, tau, kv, td.get(keys.PREFIX_MASK), td.get(keys.NORM_STATE), head=True)
+        # the head's target: the velocity z - A, or (prediction "sample") the clean chunk A
+        goal = target if policy.config.prediction == "sample" else noise - target
+        return (out - goal).pow(2).mean(-1).squeeze(1)  # [B, H]
+
     def forward(self, batch: TensorDictBase) -> TensorDict:
         policy = self.policy
         head = policy.encoder.localization_head
@@ -265,18 +288,7 @@ class FlowMatchingLoss(nn.Module):
             target = torch.where(valid.unsqueeze(-1), target, held)
             if self.padding == "hold":
                 valid = torch.ones_like(valid)
-        target = target.unsqueeze(1)  # one sample per example: K = 1
-        noise = torch.randn(target.shape, generator=self.generator).to(target)
-        u = torch.rand(n, 1, generator=self.generator)
-        # inverse-CDF draw of Beta(a, 1) keeps the generator in charge when b = 1
-        a, b = policy.config.time_beta
-        tau = (u ** (1.0 / a) if b == 1.0 else self.time_dist.sample((n, 1))).to(target) * 0.999 + 0.001
-        x_tau = tau[..., None, None] * noise + (1 - tau[..., None, None]) * target
-        kv = td.get(keys.KV_CACHE)
-        out = policy.sampler.expert(x_tau, tau, kv, td.get(keys.PREFIX_MASK), td.get(keys.NORM_STATE), head=True)
-        # the head's target: the velocity z - A, or (prediction "sample") the clean chunk A
-        goal = target if policy.config.prediction == "sample" else noise - target
-        err = (out - goal).pow(2).mean(-1).squeeze(1)  # [B, H]
+        err = self.chunk_error(td, target.unsqueeze(1))  # one sample per example: K = 1
         loss = (err * valid).sum() / valid.sum().clamp_min(1)
         if head is None:
             return TensorDict({"loss": loss, "step_error": err.detach()}, batch_size=[])
@@ -296,6 +308,16 @@ class FlowMatchingLoss(nn.Module):
 
 
 # -- checkpoints ------------------------------------------------------------------------------------
+def make_loss(policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None) -> FlowMatchingLoss:
+    """The training loss of ``policy``'s family: :class:`FlowMatchingLoss` (flow) or
+    :class:`~tdhd_rl.modules.diffusion.DiffusionLoss` (rdt, octo)."""
+    if policy.config.diffusion:
+        from tdhd_rl.modules.diffusion import DiffusionLoss
+
+        return DiffusionLoss(policy, padding=padding, generator=generator)
+    return FlowMatchingLoss(policy, padding=padding, generator=generator)
+
+
 def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | None = None) -> Path:
     """Write config (its observation mode and tracked_dim included), tokenizer vocabulary,
     normalization stats (of the tracked state too, in the state modes) and weights (atomically).

@@ -189,7 +189,15 @@ class FlowMatchingSampler(TensorDictModuleBase):
             self.generator = torch.Generator()
             self.generator.set_state(torch.frombuffer(bytearray(generator_state), dtype=torch.uint8))
 
+    def integrate(self, noise, kv, prefix_mask, state, *, clean_estimates: int = 0, guidance=None):
+        """The K chunks ``[B, K, H, A]`` from their noises (and the clean estimates of the last
+        ``clean_estimates`` steps): the Euler loop (:func:`euler_integrate`). A sampler of another
+        family (:class:`~tdhd_rl.modules.diffusion.DDIMSampler`) replaces this one method."""
+        return euler_integrate(self.expert, noise, kv, prefix_mask, state, self.num_steps,
+                               clean_estimates=clean_estimates, guidance=guidance)
+
     def draw_noise(self, batch: int, device, dtype=torch.float32) -> torch.Tensor:
+        """``z1 ~ N(0, I)`` and ``z_k = z1 + eps * eta_k`` for k = 2..K: ``[batch, K, H, A]``."""
         cfg = self.expert.config
         shape = (batch, 1, cfg.horizon, cfg.action_dim)
         z1 = torch.randn(shape, generator=self.generator, dtype=dtype).to(device)
@@ -211,11 +219,11 @@ class FlowMatchingSampler(TensorDictModuleBase):
             noise = noise.reshape(kv.shape[0], *noise.shape[-3:])
         guidance = self._guidance(tensordict, kv.shape[0])
         if self.clean_estimates:
-            samples, estimates = euler_integrate(self.expert, noise, kv, mask, state, self.num_steps,
-                                                 clean_estimates=self.NUM_CLEAN_ESTIMATES, guidance=guidance)
+            samples, estimates = self.integrate(noise, kv, mask, state, clean_estimates=self.NUM_CLEAN_ESTIMATES,
+                                                guidance=guidance)
             tensordict.set(keys.CLEAN_ESTIMATES, estimates.reshape(*batch_shape, *estimates.shape[1:]))
         else:
-            samples = euler_integrate(self.expert, noise, kv, mask, state, self.num_steps, guidance=guidance)
+            samples = self.integrate(noise, kv, mask, state, guidance=guidance)
         samples = samples.reshape(*batch_shape, *samples.shape[1:])
         tensordict.set(keys.SAMPLES, samples)
         tensordict.set(keys.NOISE, noise.reshape(*batch_shape, *noise.shape[1:]))
