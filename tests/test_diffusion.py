@@ -8,7 +8,7 @@ from tdhd_rl.modules import PolicyConfig, load_policy, make_loss, make_policy, s
 from tdhd_rl.modules.diffusion import DDIMSampler, DiffusionLoss, OctoHead, ddim_integrate, make_schedulers
 from tdhd_rl.modules.action_expert import ActionExpert
 from tests.test_observation_policy import CONF, config, observations
-from tests.test_policy import TOKENIZER
+from tests.test_policy import TOKENIZER, fit
 
 H = 12
 FAMILIES = [("rdt", "pi05"), ("octo", "pi0"), ("octo", "pi05")]
@@ -111,21 +111,11 @@ def test_ddpm_training_then_ddim_recovers_a_chunk(family, variant, batch_size, l
     obs = observations("state", batch=batch_size, seed=1)
     target = torch.linspace(-0.8, 0.8, H)[None, :, None].expand(batch_size, H, 14).clone()
     batch = obs.clone().set(keys.CHUNK, target)
-    loss = make_loss(p, generator=torch.Generator().manual_seed(0))
-    opt = torch.optim.Adam(p.parameters(), lr=lr)
     with torch.no_grad():
         before = (p.eval()(obs[:8].clone())[keys.CHUNK] - target[:8]).abs().mean().item()
-    p.train()
-    values = []
-    for _ in range(steps):
-        value = loss(batch)["loss"]
-        opt.zero_grad()
-        value.backward()
-        opt.step()
-        values.append(value.item())
+    _, final = fit(p.train(), batch, steps, lr=lr)  # the noise-prediction loss, ~1 untrained (E[z^2])
     with torch.no_grad():
         after = (p.eval()(obs[:8].clone())[keys.CHUNK] - target[:8]).abs().mean().item()
-    final = sum(values[-20:]) / 20  # the noise-prediction loss, ~1 untrained (E[z^2])
     assert final < 0.15 and after < 0.2 * before, (final, before, after)
 
 

@@ -13,7 +13,7 @@ from tdhd_rl import keys
 from tdhd_rl.envs import make_env
 from tdhd_rl.envs.tasks import instructions
 from tdhd_rl.language import InstructionTokenizer
-from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
+from tdhd_rl.modules import FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_loss, make_policy, save_policy
 from tdhd_rl.testing import tiny_policy_config
 from tdhd_rl.transforms import ChunkExecutor, TDHDTransform
 
@@ -145,9 +145,9 @@ def test_hold_padding_trains_the_held_last_action():
 
 
 def fit(policy, data, steps: int, lr: float = 2e-3) -> tuple[float, float]:
-    """Adam on the flow-matching loss of ``data`` for ``steps`` steps: the mean loss of the
-    first 10 steps and of the last 20."""
-    loss_fn = FlowMatchingLoss(policy, generator=torch.Generator().manual_seed(0))
+    """Adam on the family's loss (``make_loss``: flow matching, or DDPM for the diffusion
+    families) of ``data`` for ``steps`` steps: the mean loss of the first 10 steps and of the last 20."""
+    loss_fn = make_loss(policy, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     losses = []
     for _ in range(steps):
