@@ -98,6 +98,12 @@ def test_the_policy_writes_the_flow_familys_keys_and_round_trips(family, variant
     with torch.no_grad():
         again = q(obs.clone().set(keys.NOISE_IN, noise))
     torch.testing.assert_close(again[keys.SAMPLES], out[keys.SAMPLES])
+    # collector workers receive the policy pickled: the scheduler and the generator travel with it
+    import pickle
+
+    r = pickle.loads(pickle.dumps(p))
+    with torch.no_grad():
+        torch.testing.assert_close(r(obs.clone().set(keys.NOISE_IN, noise))[keys.SAMPLES], out[keys.SAMPLES])
 
 
 @pytest.mark.slow
