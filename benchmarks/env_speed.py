@@ -4,6 +4,7 @@ rendering, the cost of one three-view observation, and where a control step's ti
     python benchmarks/env_speed.py [--task needle] [--steps 300] [--image-size 128 128] [--repeats 3]
     python benchmarks/env_speed.py --task needle --baseline 11e4af1 --rounds 5
     python benchmarks/env_speed.py --task needle --observation image state --image-size 64 64 --steps 100
+    python benchmarks/env_speed.py --task needle --steps 30 --bullet-profile 400   # inside PyBullet's step
 
 ``--observation MODE [MODE ...]`` compares observation modes (``image``, ``state``,
 ``image+state``; docs/envs.md, "Observation modes") in one run: control steps/s with an
@@ -323,6 +324,54 @@ def compare(args) -> dict:
             "cpu_ratio": statistics.median(cpu_ratios)}
 
 
+def bullet_profile(args) -> dict:
+    """``--bullet-profile N``: where PyBullet's own time goes in ``N`` physics substeps, from its
+    profile timings (``STATE_LOGGING_PROFILE_TIMINGS``), after ``--steps`` expert-driven control
+    steps into an episode of ``--task`` (the needle is on the pad, the jaws approaching it)."""
+    import collections
+    import json
+    import re
+    import tempfile
+
+    import pybullet
+
+    from tdhd_rl import keys
+    from tdhd_rl.envs import make_env, make_expert
+
+    torch.set_num_threads(1)
+    env = make_env(args.task, privileged=True, seed=args.seed)
+    expert = make_expert(env)
+    td = env.reset()
+    for _ in range(args.steps):
+        td = expert(td)
+        td.set(keys.RENDER, torch.tensor(False))
+        td = env.step(td)["next"]
+        if bool(td[keys.DONE]):
+            raise SystemExit(f"--steps {args.steps}: the episode ended first; use fewer steps")
+    client, n = env.scene.client, args.bullet_profile
+    with tempfile.TemporaryDirectory() as tmp:
+        log = client.startStateLogging(pybullet.STATE_LOGGING_PROFILE_TIMINGS, f"{tmp}/timings.json")
+        for _ in range(n):
+            client.stepSimulation()
+        client.stopStateLogging(log)
+        (path,) = Path(tmp).glob("timings.json*")  # PyBullet appends the thread: timings.json_0.json
+        events = json.loads(path.read_text())["traceEvents"]
+    begin, total, calls = {}, collections.Counter(), collections.Counter()
+    for e in events:  # "B"/"E" pairs, each name numbered by its occurrence
+        if e["ph"] == "B":
+            begin[e["name"]] = e["ts"]
+        elif e["ph"] == "E" and e["name"] in begin:
+            name = re.sub(r"\d+$", "", e["name"])
+            total[name] += e["ts"] - begin.pop(e["name"])
+            calls[name] += 1
+    step = total["internalSingleStepSimulation"]
+    print(f"task {args.task}, seed {args.seed}, after {args.steps} control steps: PyBullet profile of {n} stepSimulation calls")
+    print(f"{'us per substep':>15} {'share':>6} {'calls':>6}  section")
+    for name, t in total.most_common(16):
+        print(f"{t / n:15.1f} {t / step:6.0%} {calls[name] / n:6.1f}  {name}")
+    return {name: t / n for name, t in total.items()}
+
+
 def _head() -> str:
     import subprocess
 
@@ -353,7 +402,11 @@ def main(argv=None) -> dict:
                     help="compare these observation modes (image, state, image+state): steps/s and episode times")
     ap.add_argument("--episodes", type=int, default=3, help="with --observation: expert episodes timed per mode")
     ap.add_argument("--every", type=int, default=10, help="with --observation: an observation every n-th step")
+    ap.add_argument("--bullet-profile", type=int, metavar="N", default=0,
+                    help="PyBullet's own time per section over N physics substeps (after --steps control steps)")
     args = ap.parse_args(argv)
+    if args.bullet_profile:
+        return bullet_profile(args)
     if args.rate_only:
         return rate_only(args)
     if args.observation:
