@@ -319,6 +319,12 @@ def strategy_label(run: dict) -> str:
     return _execution({**run, "latency": "RTC" if run.get("rtc") else "", "disturbances": ""})
 
 
+def short_label(run: dict) -> str:
+    """A strategy's class name (``TDHD`` for TDHD), ``+ RTC`` with real-time chunking: a legend entry."""
+    name = "TDHD" if _is_tdhd(run) else str(run["strategy"]).split("(")[0]
+    return f"{name} + RTC" if run.get("rtc") else name
+
+
 def plot_sweep(root: str | Path, path: str | Path) -> Path:
     """Per-stage success (hierarchical) and SR_e2e against the fixed horizon s, with TDHD as a
     dashed line at its mean executed length, one panel per (env, checkpoint); Wilson 95% bars."""
@@ -361,6 +367,7 @@ def plot_pareto(root: str | Path | list, path: str | Path, runs: list[dict] | No
     strategies as points; Wilson 95% bars. Does an adaptive horizon reach the short horizons'
     success at the long horizons' cost?"""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -370,9 +377,13 @@ def plot_pareto(root: str | Path | list, path: str | Path, runs: list[dict] | No
     if not runs:
         raise ValueError(f"{root}: no evaluation run records chunks per episode (replans_per_episode): re-run tdhd_rl.evaluate.")
     panels = list(dict.fromkeys((r["env"], r["checkpoint"], _condition(r)) for r in runs))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 3.8), squeeze=False)
+    cols = min(2, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 3.8 * rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
 
-    for ax, (env, checkpoint, condition) in zip(axes[0], panels):
+    for ax, (env, checkpoint, condition) in zip(axes.flat, panels):
         ck = [r for r in runs if (r["env"], r["checkpoint"], _condition(r)) == (env, checkpoint, condition)]
         fixed = sorted((r for r in ck if _fixed_s(r) is not None and not r.get("rtc")), key=_fixed_s)
         if fixed:
@@ -385,10 +396,13 @@ def plot_pareto(root: str | Path | list, path: str | Path, runs: list[dict] | No
             marker, color = ("*", "C3") if _is_tdhd(r) else ("D", f"C{(i % 7) + 1}")
             ax.errorbar([r["replans_per_episode"]], [100 * r["rates"]["e2e"]["value"]], yerr=error_bar(r["rates"]["e2e"]),
                         marker=marker, ms=11 if marker == "*" else 6, capsize=3, color=color, ls="none",
-                        label=strategy_label(r))
+                        label=short_label(r))
         ax.set(title=f"{env} - {Path(checkpoint).name}" + (f"\n{condition}" if condition else ""),
-               xlabel="policy calls per episode (chunks)",
-               ylabel="SR_e2e (%)", ylim=(-3, 103))
+               xlabel="policy calls per episode (chunks, log scale)",
+               ylabel="SR_e2e (%)", ylim=(-3, 103), xscale="log")
+        ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator([5, 10, 20, 50, 100, 200, 500]))
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.plot([], [], "o-", color="C0", label="fixed s")
         ax.legend(fontsize=7)
     return save_png(fig, path)
