@@ -365,7 +365,16 @@ def bullet_profile(args) -> dict:
             total[name] += e["ts"] - begin.pop(e["name"])
             calls[name] += 1
     step = total["internalSingleStepSimulation"]
+    # the scene's bodies by the attribute that holds them (needle, phantom, table, ...; the arms by side)
+    names = {}
+    for k, v in vars(env.scene).items():
+        if type(v) is int:
+            names.setdefault(v, k)  # the first name of a body (the needle before its alias "graspable")
+    names.update({arm["body"]: f"{side} arm" for side, arm in env.scene.arms.items()})
+    body = lambda i: names.get(i, f"body {i}")  # noqa: E731
+    pairs = collections.Counter(tuple(sorted((body(cp[1]), body(cp[2])))) for cp in client.getContactPoints())
     print(f"task {args.task}, seed {args.seed}, after {args.steps} control steps: PyBullet profile of {n} stepSimulation calls")
+    print("contact points now: " + (", ".join(f"{a} - {b}: {k}" for (a, b), k in pairs.most_common()) or "none"))
     print(f"{'us per substep':>15} {'share':>6} {'calls':>6}  section")
     for name, t in total.most_common(16):
         print(f"{t / n:15.1f} {t / step:6.0%} {calls[name] / n:6.1f}  {name}")

@@ -118,8 +118,8 @@ def event_profile(run_dir: str | Path, window: int = 60, bin_steps: int = 5) -> 
     "chunks"}}`` (bin centres, the bins' mean executed length and mean per-chunk statistic
     (the strategy's divergence averaged over the chunk's steps), chunks per bin)."""
     run_dir = Path(run_dir)
-    episodes = list(csv.DictReader((run_dir / "episodes.csv").open()))
-    chunks = list(csv.DictReader((run_dir / "chunks.csv").open()))
+    episodes = list(csv.DictReader((run_dir / "episodes.csv").read_text().splitlines()))
+    chunks = list(csv.DictReader((run_dir / "chunks.csv").read_text().splitlines()))
     statistic_name = json.loads((run_dir / "metrics.json").read_text())["statistic"]
     statistic = np.load(run_dir / f"{statistic_name}.npy")  # [chunks, H], the rows of chunks.csv
     if len(statistic) != len(chunks):
@@ -161,11 +161,17 @@ def _has_events(run_dir: Path) -> bool:
         return "_step" in f.readline()
 
 
-def plot_events(runs: list[dict], path: str | Path) -> Path:
+def _event_folders(runs: list[dict]) -> list[tuple[Path, dict]]:
+    """``(run folder, run)`` of every TDHD evaluation folder with contact-event columns."""
+    return [(d, r) for r in runs if _is_tdhd(r) and r["split"] == "evaluation" for d in r["dirs"] if _has_events(d)]
+
+
+def plot_events(runs: list[dict], path: str | Path, folders: list[tuple[Path, dict]] | None = None) -> Path:
     """:func:`event_profile` of every TDHD evaluation run among ``runs`` (:func:`load_runs`'s):
     a column per run folder (its env and condition), executed length (top) and mean divergence
-    (bottom) against the chunk's start relative to each stage's contact event."""
-    folders = [(d, r) for r in runs if _is_tdhd(r) and r["split"] == "evaluation" for d in r["dirs"] if _has_events(d)]
+    (bottom) against the chunk's start relative to each stage's contact event (``folders``:
+    :func:`_event_folders` of ``runs``, when already found)."""
+    folders = _event_folders(runs) if folders is None else folders
     if not folders:
         raise ValueError("no TDHD evaluation run with per-stage event steps (episodes.csv <stage>_step) to plot.")
     import matplotlib
@@ -182,9 +188,8 @@ def plot_events(runs: list[dict], path: str | Path) -> Path:
             axes[0, col].plot(xs, [p["exec_len"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
             axes[1, col].plot(xs, [p["statistic"][j] for j in keep], "o-", ms=3, color=f"C{i}", label=f"{stage} event")
         condition = ", ".join(x for x in (r["latency"], r["disturbances"]) if x) or "hold d=1"  # RTC included
-        statistic = json.loads((run_dir / "metrics.json").read_text())["statistic"]
         axes[0, col].set(title=f"{r['env']}, {condition}", ylabel="executed length (steps)")
-        axes[1, col].set(xlabel="chunk start - event step (control steps)", ylabel=f"mean {statistic} per chunk",
+        axes[1, col].set(xlabel="chunk start - event step (control steps)", ylabel=f"mean {r['statistic']} per chunk",
                          yscale="log")
         for ax in axes[:, col]:
             ax.axvline(0, color="k", lw=0.6)
@@ -204,8 +209,9 @@ def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:
     written["delay"] = plot_delay(runs, out_dir / "delay.png")
     if level:
         written["level"] = plot_level(runs, level, out_dir / "level.png")
-    if any(_is_tdhd(r) and r["split"] == "evaluation" and any(map(_has_events, r["dirs"])) for r in runs):
-        written["events"] = plot_events(runs, out_dir / "events.png")
+    folders = _event_folders(runs)
+    if folders:
+        written["events"] = plot_events(runs, out_dir / "events.png", folders)
     return written
 
 

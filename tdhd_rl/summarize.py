@@ -167,6 +167,7 @@ def load_runs(root: str | Path | list) -> list[dict]:
             "strategy_config": ms[0]["strategy_config"],
             "policy": ms[0].get("policy") or Path(checkpoint).parent.name,
             "strategy_name": ms[0].get("strategy_name"),
+            "statistic": ms[0].get("statistic"),  # what the strategy thresholds (divergence, spread, ...)
             "episodes": sum(m["episodes"] for m in ms), "rates": rates,
             "mean_exec_len": {s: sum(v) / len(v) for s, v in lens.items()},
             "truncated_fraction": {s: sum(v) / len(v) for s, v in cut.items()},

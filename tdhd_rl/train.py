@@ -271,13 +271,13 @@ class Trainer:
 
     @torch.no_grad()
     def validation_loss(self) -> float | None:
-        """The EMA policy's flow-matching loss on the test episodes (None without any)."""
+        """The EMA policy's loss (its family's: flow matching or DDPM) on the test episodes (None without any)."""
         metrics = self.validation()
         return None if metrics is None else metrics["val_loss"]
 
     @torch.no_grad()
     def validation(self) -> dict | None:
-        """``val_loss``: the EMA policy's flow-matching loss on the test episodes; with a
+        """``val_loss``: the EMA policy's loss (its family's, without the localization term) on the test episodes; with a
         localization head also ``val_localization_mm/<camera>``: the median error [mm] of each
         view's estimate of the suite's first tracked point (the needle midpoint, the lesion
         point). None without test episodes."""
@@ -285,13 +285,13 @@ class Trainer:
             return None
         loss = make_loss(self.ema, padding=self.cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(12345))
         head = self.ema.encoder.localization_head
+        layout = self._layout() if head is not None else None
         total, count, errors = 0.0, 0, []
         for batch in self.test_set.batches(self.cfg["batch_size"]):
             out = loss(batch.to(self.device, non_blocking=True))
             total += out.get("loss_flow", out["loss"]).item() * batch.shape[0]
             count += batch.shape[0]
             if head is not None:
-                layout = self._layout()
                 errors.append(localization_errors(head, out["localization_prediction"], batch.get(keys.OBJECT_LABELS).to(self.device),
                                                   layout)[layout[0][0]])
         metrics = {"val_loss": total / count}

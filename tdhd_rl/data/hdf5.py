@@ -65,6 +65,9 @@ class CorruptEpisodeError(ValueError):
         )
 
 
+_LABELS_PATH = "/".join(keys.OBJECT_LABELS)  #: the object labels' dataset in a file: /labels/objects
+
+
 def _qpos(joint_pos: np.ndarray, instrument: np.ndarray) -> np.ndarray:
     """ALOHA's qpos: 6 left joints, left gripper, 6 right joints, right gripper."""
     left_jaw = instrument[:, 0:2].mean(-1, keepdims=True)
@@ -131,7 +134,7 @@ def write_episode(path: str | Path, episode: dict, *, attrs: dict, fps: float = 
         for name in ("qpos", "state", "tcp_pose", "instrument", "stage"):
             obs.create_dataset(name, data=episode[name])
         if episode.get("labels") is not None:
-            f.create_dataset(f"{keys.OBJECT_LABELS[0]}/{keys.OBJECT_LABELS[1]}", data=np.asarray(episode["labels"], dtype=np.float32))
+            f.create_dataset(_LABELS_PATH, data=np.asarray(episode["labels"], dtype=np.float32))
         f.create_dataset("action", data=episode["action"])
         if episode.get("applied_action") is not None:
             f.create_dataset("applied_action", data=episode["applied_action"])
@@ -185,7 +188,7 @@ def read_episode(path: str | Path, *, images: bool = True) -> TensorDict:
             if "tracked" in obs:
                 td[keys.TRACKED] = torch.from_numpy(obs["tracked"][()])
                 td[keys.TRACKED_VALID] = torch.from_numpy(obs["tracked_valid"][()]).unsqueeze(-1)
-            labels = f.get(f"{keys.OBJECT_LABELS[0]}/{keys.OBJECT_LABELS[1]}")
+            labels = f.get(_LABELS_PATH)
             if labels is not None:
                 td[keys.OBJECT_LABELS] = torch.from_numpy(labels[()])
             for name, key in (("state", keys.STATE), ("tcp_pose", keys.TCP_POSE), ("instrument", keys.INSTRUMENT), ("stage", keys.STAGE)):

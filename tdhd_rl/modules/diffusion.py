@@ -87,7 +87,8 @@ class OctoHead(nn.Module):
         self.out = nn.Linear(cfg.octo_hidden, chunk)
 
     def forward(self, x, tau, kv, prefix_mask, state=None, *, head: bool = True):
-        """The predicted noise ``[B, K, H, A]`` at ``x`` ``[B, K, H, A]`` and ``tau = t / T`` ``[B, K]``."""
+        """The predicted noise ``[B, K, H, A]`` at ``x`` ``[B, K, H, A]`` and ``tau = t / T`` ``[B, K]``
+        (``head`` is the action expert's call signature: this head only predicts the noise)."""
         batch, samples = x.shape[:2]
         cond = self.time_conditioning(tau.expand(batch, samples).reshape(-1))
         out = self.head(x.flatten(0, 1), cond, self.context(kv, prefix_mask, state, samples))
@@ -178,8 +179,7 @@ class DDIMSampler(FlowMatchingSampler):
         return super().set_inpainting_guidance(None)
 
     def integrate(self, noise, kv, prefix_mask, state, *, clean_estimates: int = 0, guidance=None):
-        if guidance is not None:  # set_inpainting_guidance refuses it: nothing sets it
-            raise ValueError("DDIMSampler: no inpainting guidance.")
+        # guidance is always None: set_inpainting_guidance refuses to turn it on
         return ddim_integrate(self.expert, self.scheduler, noise, kv, prefix_mask, state, clean_estimates=clean_estimates)
 
 

@@ -307,7 +307,6 @@ class FlowMatchingLoss(nn.Module):
         }, batch_size=[])
 
 
-# -- checkpoints ------------------------------------------------------------------------------------
 def make_loss(policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None) -> FlowMatchingLoss:
     """The training loss of ``policy``'s family: :class:`FlowMatchingLoss` (flow) or
     :class:`~tdhd_rl.modules.diffusion.DiffusionLoss` (rdt, octo)."""
@@ -318,6 +317,7 @@ def make_loss(policy: FlowMatchingPolicy, *, padding: str = "mask", generator: t
     return FlowMatchingLoss(policy, padding=padding, generator=generator)
 
 
+# -- checkpoints ------------------------------------------------------------------------------------
 def save_policy(policy: FlowMatchingPolicy, path: str | Path, *, extra: dict | None = None) -> Path:
     """Write config (its observation mode and tracked_dim included), tokenizer vocabulary,
     normalization stats (of the tracked state too, in the state modes) and weights (atomically).
