@@ -10,6 +10,8 @@
 # make demo-mock  : the TDHD gate on the mock dual-arm env (seconds)
 # make train-needle-state / train-tissue-state : the recorded commands of the tracked-state
 #                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
+# make train-needle-octo / train-needle-rdt : the diffusion baselines on the needle state recipe's
+#                   data and training (checkpoints/needle_<family>.pt, tdhd_needle_<family>)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -33,7 +35,7 @@ REPRO ?= runs/reproduce
 NEEDLE_STATE_EPISODES ?= 1000
 TISSUE_STATE_EPISODES ?= 400
 
-.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -110,6 +112,18 @@ train-tissue-state: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_state/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_state.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_state/policy.pt $(TISSUE_STATE_CKPT)
+
+# the paper's diffusion baselines (docs/results.md, "The diffusion baselines"): the needle state
+# policy's collection (collect keeps the episodes already on disk) and its training recipe (H = 25,
+# expert width 96, 15000 steps of batch 64, one thread) with family octo / rdt: DDPM
+# noise-prediction training, deterministic DDIM sampling; TDHD calibrated as for the flow policy
+train-needle-octo train-needle-rdt: train-needle-%: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
+	$(BIN)/python -m tdhd_rl.train policy=$*_object 'tasks=[needle]' data_dir=data/needle_suite policy.horizon=25 \
+		policy.expert_width=96 out_dir=runs/needle_$* seed=0 steps=15000 threads=1
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_$*/policy.pt data_dir=data/needle_suite 'tasks=[needle]' \
+		out=conf/strategy/tdhd_needle_$*.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp runs/needle_$*/policy.pt checkpoints/needle_$*.pt
 
 reproduce: reproduce-needle reproduce-tissue
 

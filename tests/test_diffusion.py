@@ -148,6 +148,26 @@ def test_every_strategy_evaluates_a_diffusion_checkpoint(tmp_path, strategy):
     assert metrics["episodes"] == 1 and metrics["observation"] == "state"
 
 
+#: the fields a family's config adds to its base recipe (conf/policy/diffusion/<family>.yaml)
+FAMILY_FIELDS = {"family", "diffusion_timesteps", "beta_schedule", "num_steps", "readout_tokens", "octo_hidden", "octo_blocks"}
+
+
+@pytest.mark.parametrize("name, base", [("rdt", "pi05"), ("octo", "pi0"), ("rdt_object", "pi05_object"),
+                                        ("octo_object", "pi0_object"), ("rdt_object_staged", "pi05_object_staged"),
+                                        ("octo_object_staged", "pi0_object_staged")])
+def test_a_baseline_config_is_its_base_recipe_and_the_family_fields(name, base):
+    """The baselines are trained on the recipe they are compared with: composing one changes
+    nothing of its base's model (width, depth, horizon, normalization, observation...) but the
+    family's own fields (the state baselines once took the image model's width 256 / depth 4)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        baseline, recipe = (compose(config_name="train", overrides=[f"policy={n}", "out_dir=/tmp/unused"]).policy
+                            for n in (name, base))
+    changed = {k for k in set(baseline) | set(recipe) if baseline.get(k) != recipe.get(k)}
+    assert changed and changed <= FAMILY_FIELDS, sorted(changed - FAMILY_FIELDS)
+
+
 @pytest.mark.parametrize("name, family, mode", [("rdt", "rdt", "image"), ("octo", "octo", "image"),
                                                 ("rdt_object", "rdt", "state"), ("octo_object", "octo", "state")])
 def test_the_baseline_configs_compose_with_train(name, family, mode):
