@@ -251,7 +251,7 @@ def evaluate(cfg, policy=None) -> dict:
             return done
     torch.set_num_threads(int(cfg["threads"]))
     policy = (load_policy(cfg["checkpoint"]) if policy is None else policy).eval().to(cfg["device"])
-    cfg = {**cfg, "policy_variant": policy.config.variant,
+    cfg = {**cfg, "policy_method": policy.config.method,
            "observation": env_observation(policy.observation, cfg["env"].get("observation"), checkpoint=cfg["checkpoint"])}
     strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy
     stages = TASKS[cfg["env"]["name"]].stages  # in the suite's order
@@ -367,7 +367,7 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "strategy_config": cfg["strategy"],  # what summarize reads (kind, s, s_max)
         "statistic": name,  # the per-step statistic in <statistic>.npy and chunks.csv
         "env": cfg["env"]["name"],
-        "policy": cfg.get("policy_variant"),
+        "policy": cfg.get("policy_method"),  # Table I's row name (PolicyConfig.method)
         "observation": cfg.get("observation"),  # the env's observation mode
         "checkpoint": str(cfg["checkpoint"]),
         "seed": cfg.get("seed"),

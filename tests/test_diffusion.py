@@ -146,6 +146,13 @@ def test_every_strategy_evaluates_a_diffusion_checkpoint(tmp_path, strategy):
             "num_envs=1", "chunks_per_batch=2", "threads=1", f"out_dir={tmp_path / 'eval'}"])
     metrics = tdhd_rl.evaluate.evaluate(OmegaConf.to_container(cfg, resolve=False))
     assert metrics["episodes"] == 1 and metrics["observation"] == "state"
+    assert metrics["policy"] == "octo"  # Table I's row name: the family, not the prefix's variant (pi0)
+
+
+@pytest.mark.parametrize("family, variant, method", [("flow", "pi0", "pi0"), ("flow", "pi05", "pi05"),
+                                                     ("rdt", "pi05", "rdt"), ("octo", "pi0", "octo")])
+def test_the_method_name_is_the_variant_or_the_diffusion_family(family, variant, method):
+    assert PolicyConfig(family=family, variant=variant).method == method
 
 
 #: the fields a family's config adds to its base recipe (conf/policy/diffusion/<family>.yaml)

@@ -222,6 +222,12 @@ class PolicyConfig:
                                  f"takes localization_dim from the dataset's {keys.OBJECT_LABELS}), got {value!r}.")
 
     @property
+    def method(self) -> str:
+        """The policy's name in the tables (metrics.json's ``policy``): the variant (``pi0``,
+        ``pi05``) for the flow family, the family (``rdt``, ``octo``) for a diffusion one."""
+        return self.variant if self.family == "flow" else self.family
+
+    @property
     def diffusion(self) -> bool:
         """Whether the policy is a diffusion one (``family`` rdt or octo: DDPM training, DDIM sampling)."""
         return self.family != "flow"
