@@ -148,6 +148,12 @@ def test_shipped_checkpoints_sample_the_reference_chunks(path):
         out = policy(obs.clone())
         ctx = policy.encoder(obs.clone())
         kv = ctx.get(keys.KV_CACHE).unsqueeze(0)
-        ref = reference_euler(policy.sampler.expert, out[keys.NOISE].unsqueeze(0), kv, ctx.get(keys.PREFIX_MASK).unsqueeze(0),
-                              ctx.get(keys.NORM_STATE).unsqueeze(0), policy.config.num_steps)
-    torch.testing.assert_close(out[keys.SAMPLES], ref[0], rtol=1e-5, atol=1e-5)
+        args = (out[keys.NOISE].unsqueeze(0), kv, ctx.get(keys.PREFIX_MASK).unsqueeze(0), ctx.get(keys.NORM_STATE).unsqueeze(0))
+        if policy.config.diffusion:  # the diffusion baselines: DDIM written out
+            from tests.test_diffusion import manual_ddim
+
+            ref = manual_ddim(policy.sampler.expert, policy.sampler.scheduler, *args)
+        else:
+            ref = reference_euler(policy.sampler.expert, *args, policy.config.num_steps)
+    tol = 1e-4 if policy.config.diffusion else 1e-5  # diffusers' DDIM step against eq. 12 written out
+    torch.testing.assert_close(out[keys.SAMPLES], ref[0], rtol=tol, atol=1e-5)
