@@ -113,7 +113,7 @@ train-tissue-state: $(STAMP)
 		out=conf/strategy/tdhd_tissue_state.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_state/policy.pt $(TISSUE_STATE_CKPT)
 
-# the paper's diffusion baselines (docs/results.md, "The diffusion baselines"): the needle state
+# the paper's diffusion baselines (docs/results.md, "The paper's diffusion baselines"): the needle state
 # policy's collection (collect keeps the episodes already on disk) and its training recipe (H = 25,
 # expert width 96, 15000 steps of batch 64, one thread) with family octo / rdt: DDPM
 # noise-prediction training, deterministic DDIM sampling; TDHD calibrated as for the flow policy

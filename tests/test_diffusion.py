@@ -1,5 +1,7 @@
 """The diffusion baselines (RDT-style, Octo-style): DDPM training, deterministic DDIM sampling of
 K nearby noises from one prefix, the same keys, checkpoints and strategies as the flow family."""
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -155,8 +157,11 @@ def test_the_method_name_is_the_variant_or_the_diffusion_family(family, variant,
     assert PolicyConfig(family=family, variant=variant).method == method
 
 
-#: the fields a family's config adds to its base recipe (conf/policy/diffusion/<family>.yaml)
-FAMILY_FIELDS = {"family", "diffusion_timesteps", "beta_schedule", "num_steps", "readout_tokens", "octo_hidden", "octo_blocks"}
+def family_fields() -> set[str]:
+    """The fields the families' configs add to a base recipe (conf/policy/diffusion/<family>.yaml)."""
+    from omegaconf import OmegaConf
+
+    return {k for path in (Path(CONF) / "policy" / "diffusion").glob("*.yaml") for k in OmegaConf.load(path)}
 
 
 @pytest.mark.parametrize("name, base", [("rdt", "pi05"), ("octo", "pi0"), ("rdt_object", "pi05_object"),
@@ -172,7 +177,8 @@ def test_a_baseline_config_is_its_base_recipe_and_the_family_fields(name, base):
         baseline, recipe = (compose(config_name="train", overrides=[f"policy={n}", "out_dir=/tmp/unused"]).policy
                             for n in (name, base))
     changed = {k for k in set(baseline) | set(recipe) if baseline.get(k) != recipe.get(k)}
-    assert changed and changed <= FAMILY_FIELDS, sorted(changed - FAMILY_FIELDS)
+    fields = family_fields()
+    assert "family" in fields and changed and changed <= fields, sorted(changed - fields)
 
 
 @pytest.mark.parametrize("name, family, mode", [("rdt", "rdt", "image"), ("octo", "octo", "image"),
