@@ -10,8 +10,8 @@
 # make demo-mock  : the TDHD gate on the mock dual-arm env (seconds)
 # make train-needle-state / train-tissue-state : the recorded commands of the tracked-state
 #                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
-# make train-needle-octo / train-needle-rdt : the diffusion baselines on the needle state recipe's
-#                   data and training (checkpoints/needle_<family>.pt, tdhd_needle_<family>)
+# make train-needle-octo / train-needle-rdt / train-tissue-octo / train-tissue-rdt : the diffusion baselines on the state recipes'
+#                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -34,8 +34,11 @@ TISSUE_STRATEGY ?= tdhd_pi0_tissue
 REPRO ?= runs/reproduce
 NEEDLE_STATE_EPISODES ?= 1000
 TISSUE_STATE_EPISODES ?= 400
+# the state recipes' collections (collect keeps the episodes already on disk)
+NEEDLE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
+TISSUE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
 
-.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -95,7 +98,7 @@ train-tissue: $(STAMP)
 # H = 25 steps, a sample (clean-chunk) head and an action expert of width 96, training seed 0,
 # 15000 steps of batch 64 on one thread
 train-needle-state: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
+	$(NEEDLE_STATE_COLLECT)
 	$(BIN)/python -m tdhd_rl.train policy=pi0_object 'tasks=[needle]' data_dir=data/needle_suite policy.horizon=25 policy.prediction=sample \
 		policy.expert_width=96 out_dir=runs/needle_state seed=0 steps=15000 threads=1
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_state/policy.pt data_dir=data/needle_suite 'tasks=[needle]' \
@@ -106,7 +109,7 @@ train-needle-state: $(STAMP)
 # seed 20000; pi0_object_staged (per-stage action statistics), stage-balanced batches, chunks of
 # H = 25 steps and a sample (clean-chunk) head (docs/policy.md, "Sample prediction"), 20000 steps
 train-tissue-state: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
+	$(TISSUE_STATE_COLLECT)
 	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_object_staged balance=stage data_dir=data/tissue_suite \
 		policy.horizon=25 policy.prediction=sample out_dir=runs/tissue_state seed=0 steps=20000 threads=1
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_state/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
@@ -118,12 +121,22 @@ train-tissue-state: $(STAMP)
 # expert width 96, 15000 steps of batch 64, one thread) with family octo / rdt: DDPM
 # noise-prediction training, deterministic DDIM sampling; TDHD calibrated as for the flow policy
 train-needle-octo train-needle-rdt: train-needle-%: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
+	$(NEEDLE_STATE_COLLECT)
 	$(BIN)/python -m tdhd_rl.train policy=$*_object 'tasks=[needle]' data_dir=data/needle_suite policy.horizon=25 \
 		policy.expert_width=96 out_dir=runs/needle_$* seed=0 steps=15000 threads=1
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_$*/policy.pt data_dir=data/needle_suite 'tasks=[needle]' \
 		out=conf/strategy/tdhd_needle_$*.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/needle_$*/policy.pt checkpoints/needle_$*.pt
+
+# the same baselines on the tissue state recipe (its collection, per-stage action statistics
+# through the *_object_staged configs, stage-balanced batches, H = 25, 20000 steps of batch 64, one thread)
+train-tissue-octo train-tissue-rdt: train-tissue-%: $(STAMP)
+	$(TISSUE_STATE_COLLECT)
+	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=$*_object_staged balance=stage data_dir=data/tissue_suite \
+		policy.horizon=25 out_dir=runs/tissue_$* seed=0 steps=20000 threads=1
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_$*/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
+		out=conf/strategy/tdhd_tissue_$*.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp runs/tissue_$*/policy.pt checkpoints/tissue_$*.pt
 
 reproduce: reproduce-needle reproduce-tissue
 
