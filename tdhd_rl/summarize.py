@@ -316,8 +316,13 @@ def error_bar(rate: dict) -> list[list[float]]:
 
 
 def strategy_label(run: dict) -> str:
-    """A run's execution without its condition (for plots whose panels are conditions)."""
-    return _execution({**run, "latency": "RTC" if run.get("rtc") else "", "disturbances": ""})
+    """A run's execution without its condition or parameters (a legend entry of the plots whose
+    panels are conditions): ``fixed s=<s>``, ``TDHD`` or the strategy's class name, ``+ RTC``
+    with real-time chunking."""
+    s = _fixed_s(run)
+    if s is None:
+        return short_label(run)
+    return f"fixed s={s} + RTC" if run.get("rtc") else f"fixed s={s}"
 
 
 def short_label(run: dict) -> str:

@@ -125,6 +125,19 @@ def test_summarize_picks_s_best_on_the_calibration_seeds_per_condition(tmp_path)
     assert table_one.count("fixed s=5") == 1 and Rate(80, 100).value == 0.8
 
 
+def test_a_plot_legend_names_the_strategy_not_its_parameters():
+    from tdhd_rl.summarize import strategy_label
+
+    gate = {"strategy": "AgreementGate(theta_abs=0.0379459, r_thresh=1.77683, s_min=5, s_max=25, num_samples=3)",
+            "strategy_config": {"_target_": "tdhd_rl.transforms.AgreementGate"}, "latency": "hold", "disturbances": "eval"}
+    assert strategy_label(gate) == "AgreementGate"
+    assert strategy_label({**gate, "rtc": True}) == "AgreementGate + RTC"
+    fixed = {"strategy": "FixedHorizon(s=10, num_samples=1)", "strategy_config": {"_target_": "tdhd_rl.transforms.FixedHorizon", "s": 10}}
+    assert strategy_label(fixed) == "fixed s=10" and strategy_label({**fixed, "rtc": True}) == "fixed s=10 + RTC"
+    tdhd = {"strategy": "TDHDTransform(theta_abs=0.04)", "strategy_config": {"_target_": "tdhd_rl.transforms.TDHDTransform"}}
+    assert strategy_label(tdhd) == "TDHD"
+
+
 # -- configs ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("suite", ["needle", "tissue"])
 def test_study_configs_compose(suite):
