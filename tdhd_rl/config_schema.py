@@ -36,7 +36,7 @@ from omegaconf import OmegaConf
 
 from tdhd_rl.transforms.tdhd import DEFAULTS as TDHD_DEFAULTS
 
-__all__ = ["STRATEGY_BASES", "CalibrateConfig", "calibration_rule", "calibration_strategy", "check_device", "strategy_node", "CollectConfig", "TrackerConfig", "DeployConfig", "EvaluateConfig", "RTCConfig", "TrainConfig", "checked", "register"]
+__all__ = ["STRATEGY_BASES", "CalibrateConfig", "calibration_rule", "calibration_strategy", "check_device", "strategy_node", "CollectConfig", "TrackerConfig", "DeployConfig", "EvaluateConfig", "PretrainConfig", "RTCConfig", "TrainConfig", "checked", "register"]
 
 COLLECTORS = ("single", "multi_sync")
 #: what an evaluation's seeds are for: the reported trials, or choosing s_best (summarize)
@@ -275,6 +275,8 @@ class TrainConfig:
     stride: int = 1
     storage: str = "memory"
     init_from: Optional[str] = None
+    #: a stem.pt of python -m tdhd_rl.pretrain: the conv stem and the localization head start from it
+    init_stem: Optional[str] = None
     resume: bool = True
     threads: int = 2
     device: str = "cpu"  #: where the policy, the loss and each batch live (sampling stays on the CPU)
@@ -305,6 +307,59 @@ class TrainConfig:
 
         _one_of("balance", self.balance, BALANCE_MODES)
         check_device(self.device)
+        if self.init_from and self.init_stem:
+            raise ValueError(f"init_from={self.init_from!r} and init_stem={self.init_stem!r} both set: init_from holds a whole "
+                             f"policy (its stem included); choose one.")
+
+
+# -- pretrain ---------------------------------------------------------------------------------
+@dataclass
+class PretrainConfig:
+    policy: Any = None  #: the policy group whose conv stem and localization head are pretrained
+    suite: str = "needle"
+    tasks: Optional[List[str]] = None
+    frames_dir: str = "data/${suite}_frames"
+    episodes_per_task: int = 600
+    episodes_per_shard: int = 50
+    render_probability: float = 0.15
+    train_fraction: float = 0.9
+    seed: int = 50000
+    workers: int = 2
+    out_dir: str = "runs/pretrain_${suite}"
+    steps: int = 3000
+    batch_size: int = 128
+    lr: float = 1.0e-3
+    weight_decay: float = 1.0e-4
+    warmup_steps: int = 100
+    augment_shift: int = 4
+    augment_cameras: Optional[List[str]] = field(default_factory=lambda: ["exterior"])
+    eval_every: int = 250
+    log_every: int = 50
+    resume: bool = True
+    threads: int = 2
+
+    def __post_init__(self):
+        for name in ("episodes_per_task", "episodes_per_shard", "workers", "steps", "batch_size", "eval_every", "log_every", "threads"):
+            _at_least(name, getattr(self, name), 1)
+        _at_least("warmup_steps", self.warmup_steps, 0)
+        if self.episodes_per_task % self.episodes_per_shard:
+            raise ValueError(f"episodes_per_task={self.episodes_per_task} must be a multiple of episodes_per_shard="
+                             f"{self.episodes_per_shard} (the shards are whole).")
+        if not 0.0 < self.render_probability <= 1.0:
+            raise ValueError(f"render_probability must be in (0, 1], got {self.render_probability!r}.")
+        if not 0.0 < self.train_fraction < 1.0:
+            raise ValueError(f"train_fraction must be in (0, 1) (some shards are held out), got {self.train_fraction!r}.")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}.")
+        if self.augment_shift < 0:
+            raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {self.augment_shift!r}.")
+        if self.augment_cameras is not None:
+            from tdhd_rl import keys
+
+            unknown = [c for c in self.augment_cameras if c not in keys.CAMERAS]
+            if unknown:
+                raise ValueError(f"augment_cameras: unknown camera(s) {unknown}; the cameras are {list(keys.CAMERAS)} "
+                                 f"(null: every camera).")
 
 
 # -- strategies -------------------------------------------------------------------------------
@@ -383,7 +438,7 @@ def register() -> None:
     """Store the schemas (``<app>_schema``) and the strategy bases in Hydra's ConfigStore."""
     cs = ConfigStore.instance()
     for name, schema in (("evaluate", EvaluateConfig), ("deploy", DeployConfig), ("collect", CollectConfig),
-                         ("train", TrainConfig), ("calibrate", CalibrateConfig)):
+                         ("train", TrainConfig), ("pretrain", PretrainConfig), ("calibrate", CalibrateConfig)):
         cs.store(name=f"{name}_schema", node=schema)
     for name, target in STRATEGY_BASES.items():
         cs.store(group="strategy", name=f"base_{name}", node=strategy_node(target))

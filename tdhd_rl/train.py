@@ -27,7 +27,7 @@ from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
 from tdhd_rl.language import InstructionTokenizer
-from tdhd_rl.modules.localization import localization_errors
+from tdhd_rl.modules.localization import load_stem, localization_errors
 from tdhd_rl.modules.policy import PADDING_MODES, make_loss
 from tdhd_rl.modules import ActionFrame, PolicyConfig, compute_stats, make_policy, save_policy
 from tdhd_rl.observation import check_observation_mode
@@ -142,6 +142,11 @@ class Trainer:
                 tokenizer=InstructionTokenizer(texts),
                 seed=cfg["seed"],
             )
+            if cfg.get("init_stem"):
+                # localization pretraining (python -m tdhd_rl.pretrain): the stem and the head start from it
+                pretrained = load_stem(self.policy.encoder, cfg["init_stem"])
+                log.info("init_stem=%s: the conv stem and localization head of pretraining step %s (held-out %s)",
+                         cfg["init_stem"], pretrained.get("step"), pretrained.get("metrics"))
         self.policy.to(self.device)
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
 SCHEMAS = {"evaluate": config_schema.EvaluateConfig, "deploy": config_schema.DeployConfig,
            "collect": config_schema.CollectConfig, "train": config_schema.TrainConfig,
-           "calibrate": config_schema.CalibrateConfig}
+           "pretrain": config_schema.PretrainConfig, "calibrate": config_schema.CalibrateConfig}
 
 
 def composed(app, *overrides):

@@ -10,15 +10,26 @@ added to the flow-matching loss with ``PolicyConfig.localization_weight``
 (:class:`~tdhd_rl.modules.policy.FlowMatchingLoss`), so the keypoints are trained to locate the
 objects (Levine et al. 2016's pose supervision of a spatial-softmax encoder). The policy's
 inputs stay the views, the instruction and the proprioception: inference never calls the head.
+
+The stem and the head can also be pretrained on labelled frames alone (``python -m
+tdhd_rl.pretrain``, many more object placements than the demonstrations hold): :func:`save_stem`
+writes them with the config fields they depend on, :func:`load_stem` puts them into a policy's
+prefix encoder (``python -m tdhd_rl.train init_stem=<stem.pt>``).
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import torch
 from torch import nn
 
 from tdhd_rl.modules.normalization import Normalizer
 
-__all__ = ["LocalizationHead", "localization_errors", "localization_loss"]
+__all__ = ["STEM_FIELDS", "LocalizationHead", "load_stem", "localization_errors", "localization_loss", "save_stem"]
+
+#: the policy config fields a pretrained stem and head depend on (their shapes and inputs)
+STEM_FIELDS = ("stem_channels", "width", "tokens_per_view", "keypoints_per_view", "cameras", "image_size", "state_dim",
+               "localization_dim", "localization_hidden")
 
 
 class LocalizationHead(nn.Module):
@@ -63,3 +74,43 @@ def localization_errors(head: LocalizationHead, prediction: torch.Tensor, labels
     if start != labels.shape[-1]:
         raise ValueError(f"localization_errors: the layout {list(layout)} covers {start} dims, the labels have {labels.shape[-1]}.")
     return out
+
+
+def save_stem(path, stem: nn.Module, head: LocalizationHead, config, **extra) -> None:
+    """Write a pretrained conv stem and localization head (its label statistics included) with
+    the ``config`` (a :class:`~tdhd_rl.modules.config.PolicyConfig`) fields they depend on."""
+    from tdhd_rl._io import atomic_path
+
+    fields = config.to_dict()
+    blob = {"stem": stem.state_dict(), "localization_head": head.state_dict(),
+            "config": {k: fields[k] for k in STEM_FIELDS}, **extra}
+    with atomic_path(path, suffix=".tmp") as tmp:
+        torch.save(blob, tmp)
+
+
+def load_stem(encoder: nn.Module, path) -> dict:
+    """Load the stem and head written by :func:`save_stem` into ``encoder`` (a policy's
+    :class:`~tdhd_rl.modules.prefix_encoder.PrefixEncoder` with a localization head); the head's
+    label statistics become the file's. Returns the file's extra entries (``step``,
+    ``metrics``, ...). A file made for another config is an error naming the fields that differ."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"init_stem={path} does not exist (a stem.pt written by python -m tdhd_rl.pretrain).")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or not {"stem", "localization_head", "config"} <= set(blob):
+        raise ValueError(f"init_stem={path} is not a stem file of python -m tdhd_rl.pretrain (it has {sorted(blob)[:6]}).")
+    if getattr(encoder, "localization_head", None) is None:
+        raise ValueError(f"init_stem={path} holds a stem and a localization head; the policy has no localization head "
+                         f"(localization_weight = 0): use a policy group with one (policy=pi0_localize).")
+    mine = encoder.config.to_dict()
+    differ = {k: (mine[k], v) for k, v in blob["config"].items() if _plain(mine[k]) != _plain(v)}
+    if differ:
+        raise ValueError(f"init_stem={path} was pretrained for another policy config; (this run, the stem file): {differ}. "
+                         f"Pretrain with the same policy group and overrides.")
+    encoder.stem.load_state_dict(blob["stem"])
+    encoder.localization_head.load_state_dict(blob["localization_head"])
+    return {k: v for k, v in blob.items() if k not in ("stem", "localization_head", "config")}
+
+
+def _plain(value):
+    return list(value) if isinstance(value, (list, tuple)) else value
