@@ -317,6 +317,10 @@ class Trainer:
         stop = cfg["steps"] if until is None else min(until, cfg["steps"])
         bar = tqdm(total=cfg["steps"], initial=self.step, desc=f"training {self.out}", unit="step")
         last = {}
+        if self.step == 0 and cfg.get("init_stem"):
+            # where the pretrained stem and head start on the test episodes (step 0 of the logs)
+            for name, value in (self.validation() or {}).items():
+                self.logger.log_scalar(name, value, step=0)
         while self.step < stop:
             for group in self.optim.param_groups:
                 group["lr"] = self._lr()

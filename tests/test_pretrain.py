@@ -113,6 +113,9 @@ def test_training_starts_from_the_stem_file(pretrained, demos, tmp_path):
     # the EMA copy starts from it too
     torch.testing.assert_close(run.ema.encoder.stem.state_dict()["body.0.weight"], trainer.stem.state_dict()["body.0.weight"])
     run.run()
+    # the pretrained stem's error on the test episodes is logged at step 0, before any training step
+    rows = (tmp_path / "run" / "train" / "scalars" / "val_localization_mm" / "exterior.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [0, 1]
 
 
 def test_a_stem_file_of_another_config_is_refused(pretrained, demos, tmp_path):
