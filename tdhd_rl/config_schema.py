@@ -55,6 +55,19 @@ def _one_of(name: str, value: str, options: tuple[str, ...]) -> None:
         raise ValueError(f"{name} must be one of {options}, got {value!r}.")
 
 
+def _check_augment(shift: int, cameras) -> None:
+    """The random-shift augmentation's settings: ``shift`` pixels (>= 0) on ``cameras`` (None: all)."""
+    if shift < 0:
+        raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {shift!r}.")
+    if cameras is not None:
+        from tdhd_rl import keys
+
+        unknown = [c for c in cameras if c not in keys.CAMERAS]
+        if unknown:
+            raise ValueError(f"augment_cameras: unknown camera(s) {unknown}; the cameras are {list(keys.CAMERAS)} "
+                             f"(null: every camera).")
+
+
 def check_device(value: str, *, key: str = "device") -> None:
     """``value`` names a torch device this machine has: ``cpu``, or ``cuda`` / ``cuda:<index>``
     with a CUDA build of torch and a GPU (the paths tested; the envs always step on the CPU)."""
@@ -285,15 +298,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride", "threads"):
             _at_least(name, getattr(self, name), 1)
         _at_least("warmup_steps", self.warmup_steps, 0)
-        if self.augment_shift < 0:
-            raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {self.augment_shift!r}.")
-        if self.augment_cameras is not None:
-            from tdhd_rl import keys
-
-            unknown = [c for c in self.augment_cameras if c not in keys.CAMERAS]
-            if unknown:
-                raise ValueError(f"augment_cameras: unknown camera(s) {unknown}; the cameras are {list(keys.CAMERAS)} "
-                                 f"(null: every camera).")
+        _check_augment(self.augment_shift, self.augment_cameras)
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}.")
         if not self.lr > 0:
@@ -351,15 +356,7 @@ class PretrainConfig:
             raise ValueError(f"train_fraction must be in (0, 1) (some shards are held out), got {self.train_fraction!r}.")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr!r}.")
-        if self.augment_shift < 0:
-            raise ValueError(f"augment_shift must be a non-negative integer (pixels), got {self.augment_shift!r}.")
-        if self.augment_cameras is not None:
-            from tdhd_rl import keys
-
-            unknown = [c for c in self.augment_cameras if c not in keys.CAMERAS]
-            if unknown:
-                raise ValueError(f"augment_cameras: unknown camera(s) {unknown}; the cameras are {list(keys.CAMERAS)} "
-                                 f"(null: every camera).")
+        _check_augment(self.augment_shift, self.augment_cameras)
 
 
 # -- strategies -------------------------------------------------------------------------------
