@@ -12,7 +12,6 @@
 #                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
 # make train-needle-octo / train-needle-rdt / train-tissue-octo / train-tissue-rdt : the diffusion baselines on the state recipes'
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
-# make train-needle-image : the image policy with localization pretraining (checkpoints/needle_image.pt, tdhd_needle_image)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -39,7 +38,7 @@ TISSUE_STATE_EPISODES ?= 400
 NEEDLE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
 TISSUE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
 
-.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt train-needle-image reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -138,19 +137,6 @@ train-tissue-octo train-tissue-rdt: train-tissue-%: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_$*/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_$*.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_$*/policy.pt checkpoints/tissue_$*.pt
-
-# the image policy with localization pretraining (docs/results.md, "The image policy, pretrained to
-# locate"): 100 image demonstrations per subtask (data seed 0), labelled frames of 600 expert
-# episodes per subtask and the stem pretrained on them (3000 steps), then pi0_localize from that
-# stem, 2000 steps of batch 64 (the wrist views unshifted), one thread
-train-needle-image: $(STAMP)
-	$(BIN)/python -m tdhd_rl.collect out_dir=data/needle_img seed=0
-	$(BIN)/python -m tdhd_rl.pretrain out_dir=runs/needle_image_stem threads=1
-	$(BIN)/python -m tdhd_rl.train policy=pi0_localize init_stem=runs/needle_image_stem/stem.pt data_dir=data/needle_img \
-		out_dir=runs/needle_image seed=0 steps=2000 augment_shift=4 'augment_cameras=[exterior]' threads=1
-	$(BIN)/python -m tdhd_rl.calibrate checkpoint=runs/needle_image/policy.pt data_dir=data/needle_img \
-		out=conf/strategy/tdhd_needle_image.yaml report_dir=docs/calibration
-	mkdir -p checkpoints && cp runs/needle_image/policy.pt checkpoints/needle_image.pt
 
 reproduce: reproduce-needle reproduce-tissue
 

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.config_schema import PretrainConfig, checked
-from tdhd_rl.data.frames import frame_shard_path, is_complete_shard, load_frames, render_shard
+from tdhd_rl.data.frames import frame_shard_path, is_complete_shard, load_frames, render_shard, shard_split
 from tdhd_rl.modules import PolicyConfig, compute_stats
 from tdhd_rl.modules.localization import LocalizationHead, localization_errors, localization_loss, save_stem
 from tdhd_rl.modules.normalization import Normalizer
@@ -118,8 +118,6 @@ def render(cfg) -> int:
 
 
 def shard_files(cfg, split: str) -> list[Path]:
-    from tdhd_rl.data.frames import shard_split
-
     return [frame_shard_path(cfg["frames_dir"], task, i) for task in cfg["tasks"] for i in range(cfg["shards_per_task"])
             if shard_split(i, cfg["shards_per_task"], cfg["train_fraction"]) == split]
 

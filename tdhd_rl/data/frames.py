@@ -64,6 +64,11 @@ def _frame(td, seed: int, step: int) -> dict:
     }
 
 
+def _stack(rows: list, shape: tuple, dtype) -> np.ndarray:
+    """``rows`` stacked ``[N, *shape]`` (an empty ``[0, *shape]`` for a shard that drew no frame)."""
+    return np.stack(rows).astype(dtype, copy=False) if rows else np.zeros((0, *shape), dtype)
+
+
 def render_shard(job: tuple) -> dict:
     """Render shard ``shard`` of ``task`` (worker side): ``job = (cfg, task_index, task, shard)``
     with ``cfg`` holding ``frames_dir``, ``suite``, ``image_size``, ``seed``,
@@ -98,15 +103,14 @@ def render_shard(job: tuple) -> dict:
     path = frame_shard_path(cfg["frames_dir"], task, shard)
     split = shard_split(shard, int(cfg["shards_per_task"]), float(cfg["train_fraction"]))
     with atomic_path(path, prefix=f".{path.stem}.", suffix=".tmp") as tmp, h5py.File(tmp, "w") as f:
-        n = len(frames)
-        for cam in keys.CAMERAS:
-            data = np.stack([fr["images"][cam] for fr in frames]) if n else np.zeros((0, 3, *size), np.uint8)
-            f.create_dataset(f"images/{cam}", data=data, chunks=(1, *data.shape[1:]) if n else None,
-                             compression="gzip", compression_opts=4)
         state_dim = env.observation_spec[keys.STATE].shape[-1]
         label_dim = env.observation_spec[keys.PRIVILEGED, "tracked"].shape[-1]
-        f.create_dataset("state", data=np.stack([fr["state"] for fr in frames]) if n else np.zeros((0, state_dim), np.float32))
-        f.create_dataset("labels/objects", data=np.stack([fr["labels"] for fr in frames]) if n else np.zeros((0, label_dim), np.float32))
+        for cam in keys.CAMERAS:
+            data = _stack([fr["images"][cam] for fr in frames], (3, *size), np.uint8)
+            f.create_dataset(f"images/{cam}", data=data, chunks=(1, *data.shape[1:]) if len(data) else None,
+                             compression="gzip", compression_opts=4)
+        f.create_dataset("state", data=_stack([fr["state"] for fr in frames], (state_dim,), np.float32))
+        f.create_dataset("labels/objects", data=_stack([fr["labels"] for fr in frames], (label_dim,), np.float32))
         f.create_dataset("episode_seed", data=np.asarray([fr["seed"] for fr in frames], dtype=np.int64))
         f.create_dataset("step", data=np.asarray([fr["step"] for fr in frames], dtype=np.int64))
         f.attrs.update(format=FRAMES_FORMAT, suite=cfg["suite"], task=task, split=split, image_size=list(size),
