@@ -26,6 +26,7 @@ weight_decay: 1.0e-4
 warmup_steps: 100
 augment_shift: 4             # random-shift augmentation [px], as in training
 augment_cameras: [exterior]  # the cameras it shifts (a wrist view's shift moves the target against the jaws)
+augment_state_noise: 0.0     # Gaussian noise on the proprioception the head reads, x each dim's std (as train's)
 eval_every: 250              # held-out localization error [mm] per view
 log_every: 50
 resume: true                 # continue the run in out_dir from its checkpoint

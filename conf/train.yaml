@@ -23,6 +23,7 @@ log_every: 50
 logger: csv                # torchrl logger: csv, or tensorboard (needs the tensorboard package)
 augment_shift: 4           # random-shift image augmentation [px] (0: off)
 augment_cameras: null      # the cameras it shifts (null: all; [exterior]: not the wrist views, whose shift moves the target against the jaws)
+augment_state_noise: 0.0   # Gaussian noise on the proprioception the encoder reads, x each dim's std (0: off; docs/data.md, "Training")
 balance: none              # batches: none (every sample alike) or stage (every stage's instruction alike: short contact stages trained as often)
 padding: mask              # steps past an episode end: mask (left out of the loss) or hold (trained to hold the last action)
 stride: 1                  # keep every stride-th frame of each episode

@@ -55,6 +55,12 @@ def _one_of(name: str, value: str, options: tuple[str, ...]) -> None:
         raise ValueError(f"{name} must be one of {options}, got {value!r}.")
 
 
+def _check_state_noise(scale: float) -> None:
+    """The proprioception noise's scale: >= 0, in units of each state dim's std."""
+    if not scale >= 0.0:
+        raise ValueError(f"augment_state_noise must be >= 0 (in units of each proprioception dim's std), got {scale!r}.")
+
+
 def _check_augment(shift: int, cameras) -> None:
     """The random-shift augmentation's settings: ``shift`` pixels (>= 0) on ``cameras`` (None: all)."""
     if shift < 0:
@@ -283,6 +289,9 @@ class TrainConfig:
     #: the jaws, so a shift of its image moves the target against them (4 px is 2 mm at the
     #: reach: scripts/view_resolution.py); the exterior view's shift moves both alike
     augment_cameras: Optional[List[str]] = None
+    #: Gaussian noise on the proprioception the encoder reads, in units of each dim's std over the
+    #: demonstrations (0: off); the targets stay the measured state's (docs/data.md, "Training")
+    augment_state_noise: float = 0.0
     padding: str = "mask"
     balance: str = "none"
     stride: int = 1
@@ -299,6 +308,7 @@ class TrainConfig:
             _at_least(name, getattr(self, name), 1)
         _at_least("warmup_steps", self.warmup_steps, 0)
         _check_augment(self.augment_shift, self.augment_cameras)
+        _check_state_noise(self.augment_state_noise)
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}.")
         if not self.lr > 0:
@@ -338,6 +348,8 @@ class PretrainConfig:
     warmup_steps: int = 100
     augment_shift: int = 4
     augment_cameras: Optional[List[str]] = field(default_factory=lambda: ["exterior"])
+    #: Gaussian noise on the proprioception the head reads, x each dim's std (as train's)
+    augment_state_noise: float = 0.0
     eval_every: int = 250
     log_every: int = 50
     resume: bool = True
@@ -352,6 +364,7 @@ class PretrainConfig:
                              f"{self.episodes_per_shard} (the shards are whole).")
         if not 0.0 < self.render_probability <= 1.0:
             raise ValueError(f"render_probability must be in (0, 1], got {self.render_probability!r}.")
+        _check_state_noise(self.augment_state_noise)
         if not 0.0 < self.train_fraction < 1.0:
             raise ValueError(f"train_fraction must be in (0, 1) (some shards are held out), got {self.train_fraction!r}.")
         if not self.lr > 0:

@@ -197,7 +197,10 @@ class Pretrainer:
             views.append(image)
         images = torch.stack(views, dim=1)  # [B, V, 3, H, W]
         _, points = self.stem.encode(images.flatten(0, 1))
-        return self.head(points.unflatten(0, images.shape[:2]), self.state_norm.normalize(batch.get(keys.STATE).float()))
+        state = batch.get(keys.STATE).float()
+        if augment:
+            state = self.state_norm.jitter(state, self.cfg.get("augment_state_noise", 0.0), self.data_gen)
+        return self.head(points.unflatten(0, images.shape[:2]), self.state_norm.normalize(state))
 
     @torch.no_grad()
     def validation(self) -> dict:

@@ -151,7 +151,8 @@ class Trainer:
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
         self.data_gen = torch.Generator().manual_seed(cfg["seed"])
-        self.loss = make_loss(self.policy, padding=cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(cfg["seed"] + 1))
+        self.loss = make_loss(self.policy, padding=cfg.get("padding", "mask"), generator=torch.Generator().manual_seed(cfg["seed"] + 1),
+                              state_noise=cfg.get("augment_state_noise", 0.0))
         self.step = 0
         if cfg["resume"] and (self.out / CHECKPOINT).exists():
             self._load()

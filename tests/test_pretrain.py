@@ -82,6 +82,30 @@ def test_config_errors_name_the_value(tmp_path):
         Pretrainer(pretrain_cfg(tmp_path, episodes_per_task=5))
     with pytest.raises(ValueError, match=r"render_probability must be in \(0, 1\], got 0.0"):
         Pretrainer(pretrain_cfg(tmp_path, render_probability=0.0))
+    with pytest.raises(ValueError, match=r"augment_state_noise must be >= 0 .* got -1"):
+        Pretrainer(pretrain_cfg(tmp_path, augment_state_noise=-1))
+
+
+def test_state_noise_reaches_the_head_in_training_only(pretrained):
+    _, trainer, _, _ = pretrained
+    batch = trainer.val_set[:32]
+    seen = []
+    hook = trainer.head.register_forward_pre_hook(lambda module, args: seen.append(args[1].clone()))
+    shift = trainer.cfg["augment_shift"]
+    trainer.cfg["augment_state_noise"] = 0.5
+    try:
+        trainer.predict(batch, augment=True)
+        trainer.predict(batch, augment=False)
+    finally:
+        trainer.cfg["augment_state_noise"] = 0.0
+        hook.remove()
+    assert trainer.cfg["augment_shift"] == shift
+    state = batch.get(keys.STATE).float()
+    torch.testing.assert_close(seen[1], trainer.state_norm.normalize(state))  # validation reads the measured state
+    std = trainer.state_norm.std
+    moving = std > 1e-4  # the dims that vary over the frames
+    scaled = (trainer.state_norm.unnormalize(seen[0]) - state)[:, moving] / std[moving]  # 0.5 x each dim's std
+    assert moving.sum() > 10 and 0.4 < float(scaled.std()) < 0.6
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import torch
 
 from tdhd_rl.collect import run as collect
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
-from tdhd_rl.modules import load_policy
+from tdhd_rl.modules import load_policy, make_loss
 from tdhd_rl.train import Trainer
 from tdhd_rl import keys
 from tdhd_rl.testing import tiny_policy_config
@@ -258,3 +258,24 @@ def test_augment_cameras_shift_only_the_views_named(data_dir, tmp_path):
     for cam in (keys.LEFT_WRIST, keys.RIGHT_WRIST):
         assert torch.equal(seen[0][keys.camera_key(cam)], plain[keys.camera_key(cam)])
     assert not torch.equal(seen[0][keys.camera_key(keys.EXTERIOR)], plain[keys.camera_key(keys.EXTERIOR)])
+
+
+def test_state_noise_reaches_the_encoder_only(data_dir, tmp_path):
+    with pytest.raises(ValueError, match=r"augment_state_noise must be >= 0 .* got -0.1"):
+        Trainer(cfg(data_dir, tmp_path / "bad", augment_state_noise=-0.1))
+    trainer = Trainer(cfg(data_dir, tmp_path / "run", steps=1, augment_state_noise=0.5))
+    encoder = trainer.policy.encoder
+    batch = trainer.train_set.sample(32, generator=torch.Generator().manual_seed(0))
+    measured = batch.get(keys.STATE).clone()
+    seen = []
+    hook = encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].get(keys.STATE).clone()))
+    trainer.loss(batch)
+    hook.remove()
+    assert torch.equal(batch.get(keys.STATE), measured)  # the batch (and the targets' frame) keeps the measured state
+    scaled = (seen[0] - measured) / encoder.state_normalizer.std
+    assert 0.4 < float(scaled.std()) < 0.6 and abs(float(scaled.mean())) < 0.1  # 0.5 x each dim's std
+    seen.clear()
+    hook = encoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].get(keys.STATE).clone()))
+    make_loss(trainer.policy)(batch)  # the default (and the validation loss): the measured state
+    hook.remove()
+    assert torch.equal(seen[0], measured)

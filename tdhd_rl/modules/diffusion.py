@@ -189,8 +189,8 @@ class DiffusionLoss(FlowMatchingLoss):
     denoiser's predicted noise against ``z``, squared error over the valid chunk steps. Targets,
     padding and the localization term are :class:`FlowMatchingLoss`'s."""
 
-    def __init__(self, policy, *, padding: str = "mask", generator: torch.Generator | None = None):
-        super().__init__(policy, padding=padding, generator=generator)
+    def __init__(self, policy, *, padding: str = "mask", generator: torch.Generator | None = None, state_noise: float = 0.0):
+        super().__init__(policy, padding=padding, generator=generator, state_noise=state_noise)
         if not policy.config.diffusion:
             raise ValueError(f"DiffusionLoss trains family rdt or octo, got family={policy.config.family!r}.")
         self.ddpm = make_schedulers(policy.config)[0]

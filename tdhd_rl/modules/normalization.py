@@ -85,6 +85,17 @@ class Normalizer(nn.Module):
     def stats(self) -> dict[str, torch.Tensor]:
         return {name: getattr(self, name).clone() for name in ("mean", "std", "q01", "q99")}
 
+    def jitter(self, x: torch.Tensor, scale: float, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``x`` plus Gaussian noise of ``scale`` times each dim's std (an augmentation in the
+        data's own units, e.g. the proprioception noise of training), drawn on the CPU from
+        ``generator`` so a seeded run draws the same noise on any device."""
+        if self.groups:
+            raise ValueError("jitter needs a normalizer with one set of statistics (groups = 0).")
+        if not scale:
+            return x
+        noise = torch.randn(x.shape, generator=generator).to(x)
+        return x + float(scale) * self.std.to(x) * noise
+
 
 def instruction_groups(texts: list[str], instructions: tuple[str, ...] | list[str], *, where: str = "") -> torch.Tensor:
     """The index in ``instructions`` of each of ``texts`` (the statistics row of its stage)."""

@@ -242,12 +242,16 @@ class FlowMatchingLoss(nn.Module):
     longer than H (most samples padded) masking leaves a large part of every chunk free.
     """
 
-    def __init__(self, policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None):
+    def __init__(self, policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None,
+                 state_noise: float = 0.0):
         super().__init__()
         if padding not in PADDING_MODES:
             raise ValueError(f"padding must be one of {PADDING_MODES}, got {padding!r}.")
+        if not float(state_noise) >= 0.0:
+            raise ValueError(f"state_noise must be >= 0 (in units of each proprioception dim's std), got {state_noise!r}.")
         self.policy = policy
         self.padding = padding
+        self.state_noise = float(state_noise)
         a, b = policy.config.time_beta
         self.time_dist = torch.distributions.Beta(torch.tensor(a), torch.tensor(b))
         self.generator = generator
@@ -269,10 +273,21 @@ class FlowMatchingLoss(nn.Module):
         goal = target if policy.config.prediction == "sample" else noise - target
         return (out - goal).pow(2).mean(-1).squeeze(1)  # [B, H]
 
+    def _encoder_inputs(self, batch: TensorDictBase) -> TensorDictBase:
+        """The encoder's keys of ``batch``; with ``state_noise > 0`` its proprioception plus
+        Gaussian noise of ``state_noise`` times each dim's std over the demonstrations (the state
+        normalizer's), drawn from the loss's generator. Only the encoder's copy is noised: the
+        target chunk's frame (delta actions) stays relative to the measured state."""
+        inputs = self.policy.encoder.in_keys
+        td = batch.select(*inputs, strict=False).copy()
+        if self.state_noise and keys.STATE in td.keys(True):
+            td.set(keys.STATE, self.policy.encoder.state_normalizer.jitter(td.get(keys.STATE), self.state_noise, self.generator))
+        return td
+
     def forward(self, batch: TensorDictBase) -> TensorDict:
         policy = self.policy
         head = policy.encoder.localization_head
-        td = policy.encoder(batch.select(*policy.encoder.in_keys, strict=False).copy(), keypoints=head is not None)
+        td = policy.encoder(self._encoder_inputs(batch), keypoints=head is not None)
         chunk = policy.action_frame.to_delta(batch.get(keys.CHUNK).float(), batch.get(keys.STATE, None),
                                              batch.get(keys.TRACKED, None))
         group = stats_group(batch, policy.config.stats_instructions, where="FlowMatchingLoss")
@@ -307,14 +322,15 @@ class FlowMatchingLoss(nn.Module):
         }, batch_size=[])
 
 
-def make_loss(policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None) -> FlowMatchingLoss:
+def make_loss(policy: FlowMatchingPolicy, *, padding: str = "mask", generator: torch.Generator | None = None,
+              state_noise: float = 0.0) -> FlowMatchingLoss:
     """The training loss of ``policy``'s family: :class:`FlowMatchingLoss` (flow) or
     :class:`~tdhd_rl.modules.diffusion.DiffusionLoss` (rdt, octo)."""
     if policy.config.diffusion:
         from tdhd_rl.modules.diffusion import DiffusionLoss
 
-        return DiffusionLoss(policy, padding=padding, generator=generator)
-    return FlowMatchingLoss(policy, padding=padding, generator=generator)
+        return DiffusionLoss(policy, padding=padding, generator=generator, state_noise=state_noise)
+    return FlowMatchingLoss(policy, padding=padding, generator=generator, state_noise=state_noise)
 
 
 # -- checkpoints ------------------------------------------------------------------------------------
