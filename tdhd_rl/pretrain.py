@@ -145,7 +145,7 @@ class Pretrainer:
         labels = self.train_set.get(keys.OBJECT_LABELS)
         self.config = config = PolicyConfig(**{**cfg["policy"], "localization_dim": int(labels.shape[-1])})
         torch.manual_seed(cfg["seed"])
-        self.stem = ConvStem(config.stem_channels, config.width, config.tokens_per_view, config.keypoints_per_view)
+        self.stem = ConvStem.from_config(config)
         self.head = LocalizationHead(len(config.cameras), config.keypoints_per_view, config.state_dim, config.localization_dim,
                                      config.localization_hidden, Normalizer(config.localization_dim, config.normalization,
                                                                             compute_stats(labels.float())))
@@ -163,7 +163,7 @@ class Pretrainer:
     # -- checkpoints --------------------------------------------------------------------------
     def _load(self) -> None:
         state = torch.load(self.out / CHECKPOINT, map_location="cpu", weights_only=True)
-        if state["config"] != self.config.to_dict():
+        if PolicyConfig(**state["config"]).to_dict() != self.config.to_dict():  # (a file's defaults filled in)
             raise ValueError(f"out_dir={self.out} holds a pretraining run of another policy config; set out_dir to a new "
                              f"folder (or resume=false to start over there).")
         self.stem.load_state_dict(state["stem"])

@@ -37,6 +37,36 @@ def test_config_names_what_the_head_needs():
     assert not PolicyConfig(**TINY).localization
 
 
+def test_stem_strides_set_the_keypoint_map_resolution(tmp_path):
+    from tdhd_rl.modules.localization import load_stem, save_stem
+    from tdhd_rl.modules.prefix_encoder import ConvStem
+
+    images = torch.randint(0, 255, (2, 3, 16, 16), dtype=torch.uint8)
+    for strides, side in (((), 4), ((2, 2), 4), ((2, 1), 8)):
+        stem = ConvStem.from_config(PolicyConfig(**{**LOCALIZE, "localization_dim": D, "stem_strides": strides}))
+        assert stem.body(images.float()).shape[-2:] == (side, side)  # 16 px / the strides' product
+        tokens, points = stem.encode(images)
+        assert tokens.shape == (2, 4 + 4, 32) and points.shape == (2, 4, 2)  # the same tokens at any resolution
+    with pytest.raises(ValueError, match=r"stem_strides must give a stride of 1 or 2 for each of the 2 stem_channels \[8, 16\], got \[2\]"):
+        PolicyConfig(**{**TINY, "stem_strides": (2,)})
+    with pytest.raises(ValueError, match=r"got \[2, 3\]"):
+        PolicyConfig(**{**TINY, "stem_strides": (2, 3)})
+    # a stem file records its strides; one of other strides (or one that predates the field: all 2) is refused
+    fine = policy()
+    coarse = make_policy({**LOCALIZE, "localization_dim": D, "stem_strides": (2, 2)}, tokenizer=TOKENIZER, seed=0)
+    save_stem(tmp_path / "stem.pt", coarse.encoder.stem, coarse.encoder.localization_head, coarse.config)
+    load_stem(fine.encoder, tmp_path / "stem.pt")  # (2, 2) is the default
+    fine = make_policy({**LOCALIZE, "localization_dim": D, "stem_strides": (2, 1)}, tokenizer=TOKENIZER, seed=0)
+    with pytest.raises(ValueError, match=r"stem_strides.: \(\(2, 1\), \(2, 2\)\)"):
+        load_stem(fine.encoder, tmp_path / "stem.pt")
+    blob = torch.load(tmp_path / "stem.pt", weights_only=True)
+    del blob["config"]["stem_strides"]
+    torch.save(blob, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="stem_strides"):
+        load_stem(fine.encoder, tmp_path / "old.pt")
+    load_stem(policy().encoder, tmp_path / "old.pt")
+
+
 def batch(n=6, seed=0, labels=True):
     g = torch.Generator().manual_seed(seed)
     td = {

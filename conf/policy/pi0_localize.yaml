@@ -8,6 +8,7 @@ defaults:
   - _self_
 
 keypoints_per_view: 8       # spatial-softmax keypoints per view: tokens for the policy, the head's input
+stem_strides: []            # each stem conv's stride ([] : all 2, keypoints off an 8x8 map at 64x64; [2,2,1]: 16x16)
 localization_weight: 1.0    # weight of the localization loss next to the flow-matching loss
 localization_dim: null      # D of /labels/objects (taken from the dataset)
 localization_hidden: 128

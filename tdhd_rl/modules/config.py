@@ -1,6 +1,7 @@
 """Configuration of the flow-matching VLA policy (one dataclass, checked on construction)."""
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 from tdhd_rl import keys
@@ -43,7 +44,10 @@ class PolicyConfig:
     horizon: int = 50  #: H, actions per chunk
     tokens_per_view: int = 16  #: image tokens per camera (adaptive pooling to a square grid)
     keypoints_per_view: int = 0  #: extra tokens per camera: spatial-softmax keypoints of the stem's last feature map
-    stem_channels: tuple[int, ...] = (16, 32, 64)  #: conv stem, one stride-2 conv per entry
+    stem_channels: tuple[int, ...] = (16, 32, 64)  #: conv stem, one 3x3 conv per entry
+    #: each stem conv's stride, 1 or 2 (empty: 2 for every conv). The keypoints are read off the
+    #: last feature map: (2, 2, 1) keeps it at 1/4 of the image (16x16 at 64x64) instead of 1/8
+    stem_strides: tuple[int, ...] = ()
     width: int = 256  #: prefix encoder width
     mlp_ratio: int = 4
     expert_width: int = 48  #: action expert width
@@ -126,6 +130,8 @@ class PolicyConfig:
         self.cameras = tuple(self.cameras)
         self.image_size = tuple(int(v) for v in self.image_size)
         self.stem_channels = tuple(int(v) for v in self.stem_channels)
+        # empty: every conv at stride 2 (the field's default, and what files without it meant)
+        self.stem_strides = tuple(int(v) for v in self.stem_strides) or (2,) * len(self.stem_channels)
         self.time_beta = tuple(float(v) for v in self.time_beta)
         self.delta_action_dims = tuple(int(v) for v in self.delta_action_dims)
         self.delta_state_dims = tuple(int(v) for v in self.delta_state_dims)
@@ -191,8 +197,11 @@ class PolicyConfig:
             raise ValueError(f"stats_instructions must be distinct, got {list(self.stats_instructions)}.")
         if self.reads_image and not self.cameras:
             raise ValueError("the policy needs at least one camera.")
-        if min(self.image_size) < 2 ** len(self.stem_channels):
-            raise ValueError(f"image_size {self.image_size} is too small for {len(self.stem_channels)} stride-2 convs.")
+        if len(self.stem_strides) != len(self.stem_channels) or set(self.stem_strides) - {1, 2}:
+            raise ValueError(f"stem_strides must give a stride of 1 or 2 for each of the {len(self.stem_channels)} stem_channels "
+                             f"{list(self.stem_channels)}, got {list(self.stem_strides)}.")
+        if min(self.image_size) < math.prod(self.stem_strides):
+            raise ValueError(f"image_size {self.image_size} is too small for the stem's strides {list(self.stem_strides)}.")
         if not self.eps > 0:
             raise ValueError(f"eps must be positive, got {self.eps!r}.")
         if self.diffusion and self.num_steps > self.diffusion_timesteps:

@@ -28,7 +28,7 @@ from tdhd_rl.modules.normalization import Normalizer
 __all__ = ["STEM_FIELDS", "LocalizationHead", "load_stem", "localization_errors", "localization_loss", "save_stem"]
 
 #: the policy config fields a pretrained stem and head depend on (their shapes and inputs)
-STEM_FIELDS = ("stem_channels", "width", "tokens_per_view", "keypoints_per_view", "cameras", "image_size", "state_dim",
+STEM_FIELDS = ("stem_channels", "stem_strides", "width", "tokens_per_view", "keypoints_per_view", "cameras", "image_size", "state_dim",
                "localization_dim", "localization_hidden")
 
 
@@ -103,7 +103,9 @@ def load_stem(encoder: nn.Module, path) -> dict:
         raise ValueError(f"init_stem={path} holds a stem and a localization head; the policy has no localization head "
                          f"(localization_weight = 0): use a policy group with one (policy=pi0_localize).")
     mine = encoder.config.to_dict()
-    differ = {k: (mine[k], v) for k, v in blob["config"].items() if _plain(mine[k]) != _plain(v)}
+    # a file that predates stem_strides had every conv at stride 2
+    theirs = {"stem_strides": [2] * len(blob["config"]["stem_channels"]), **blob["config"]}
+    differ = {k: (mine[k], v) for k, v in theirs.items() if _plain(mine[k]) != _plain(v)}
     if differ:
         raise ValueError(f"init_stem={path} was pretrained for another policy config; (this run, the stem file): {differ}. "
                          f"Pretrain with the same policy group and overrides.")

@@ -43,11 +43,14 @@ class ConvStem(nn.Module):
     (``keypoints > 0``) one token per spatial-softmax keypoint: its coordinates through a linear
     map plus a learned embedding of which keypoint it is."""
 
-    def __init__(self, channels: tuple[int, ...], width: int, tokens: int, keypoints: int = 0):
+    def __init__(self, channels: tuple[int, ...], width: int, tokens: int, keypoints: int = 0, strides: tuple[int, ...] = ()):
         super().__init__()
+        strides = tuple(strides) or (2,) * len(channels)
+        if len(strides) != len(channels):
+            raise ValueError(f"ConvStem: {len(strides)} strides {list(strides)} for {len(channels)} convs {list(channels)}.")
         layers, c_in = [], 3
-        for c in channels:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]
+        for c, stride in zip(channels, strides):
+            layers += [nn.Conv2d(c_in, c, 3, stride=stride, padding=1), nn.GroupNorm(min(8, c), c), nn.GELU()]
             c_in = c
         self.body = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(round(tokens ** 0.5))
@@ -56,6 +59,11 @@ class ConvStem(nn.Module):
         if keypoints:
             self.kp_proj = nn.Linear(2, width)
             self.kp_embed = nn.Parameter(torch.randn(keypoints, width) * 0.02)
+
+    @classmethod
+    def from_config(cls, config) -> "ConvStem":
+        """The stem of a :class:`~tdhd_rl.modules.config.PolicyConfig`."""
+        return cls(config.stem_channels, config.width, config.tokens_per_view, config.keypoints_per_view, config.stem_strides)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """uint8 ``[N, 3, H, W]`` -> ``[N, tokens + keypoints, width]``."""
@@ -158,7 +166,7 @@ class PrefixEncoder(TensorDictModuleBase):
         # created in the order of the image-only encoder, so that one built from a seed has the
         # weights it had before the observation modes existed
         if cfg.reads_image:
-            self.stem = pretrained_stem or ConvStem(cfg.stem_channels, cfg.width, cfg.tokens_per_view, cfg.keypoints_per_view)
+            self.stem = pretrained_stem or ConvStem.from_config(cfg)
             self.image_tokens = cfg.tokens_per_view + cfg.keypoints_per_view  #: per view
             self.view_embed = nn.Parameter(torch.zeros(len(cfg.cameras), self.image_tokens, cfg.width))
         elif pretrained_stem is not None:
