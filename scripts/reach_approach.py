@@ -3,10 +3,13 @@
 Runs a checkpoint with a fixed horizon ``--s`` on ``--episodes`` episodes (seeds from ``--seed``,
 privileged simulator state on) and prints, per episode, whether it reached and the TCP's
 closest approach to the needle midpoint: distance, its horizontal part (xy) and its height
-above the midpoint (z). A reach that fails with a small z and a large xy came down beside the
-needle; one with a large z never descended.
+above the midpoint (z), and its signed x and y: their mean over the episodes is the reach's
+bias. A reach that fails with a small z and a large xy came down beside the needle; one with a
+large z never descended. ``--expert`` drives the same seeds with the scripted expert instead
+(its bias is the floor: the arm's tracking error).
 
     python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --s 10
+    python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --expert
 """
 from __future__ import annotations
 
@@ -18,25 +21,30 @@ import torch
 
 from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
-from tdhd_rl.envs import TASKS, make_env
+from tdhd_rl.envs import TASKS, make_env, make_expert
 from tdhd_rl.envs.tasks.needle import needle_frame
 from tdhd_rl.modules import load_policy
 from tdhd_rl.transforms import FixedHorizon, gated_policy
 
 
-def episode(policy, actor, seed: int, s: int) -> dict:
+def episode(policy, actor, seed: int, s: int, expert: bool = False) -> dict:
     """One reach episode, executing the first ``s`` steps of each chunk of ``actor``
-    (:func:`gated_policy`: the chunk in the env's units, TCP positions absolute)."""
+    (:func:`gated_policy`: the chunk in the env's units, TCP positions absolute), or
+    (``expert``) the scripted expert's actions."""
     env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size),
                    observation=policy.observation)
+    driver = make_expert(env) if expert else None
     td = env.reset()
     best, steps, reached = None, 0, False
     max_steps = TASKS["needle_reach"].max_steps
     while steps < max_steps and not reached:
-        with torch.no_grad():
-            chunk = actor(td.clone())[keys.CHUNK]
-        for action in chunk[:s]:
-            td = env.step(td.set(keys.ACTION, action))["next"]
+        if driver is None:
+            with torch.no_grad():
+                chunk = actor(td.clone())[keys.CHUNK][:s]
+        else:
+            chunk = [None] * s
+        for action in chunk:
+            td = env.step(td.set(keys.ACTION, action) if driver is None else driver(td))["next"]
             steps += 1
             tcp, _ = env.scene.tcp_pose("left")
             offset = tcp - needle_frame(env.scene)["midpoint"]
@@ -47,7 +55,8 @@ def episode(policy, actor, seed: int, s: int) -> dict:
                 break
     env.close()
     return {"seed": seed, "reached": reached, "steps": steps, "closest_mm": float(np.linalg.norm(best) * 1000),
-            "xy_mm": float(np.linalg.norm(best[:2]) * 1000), "z_mm": float(best[2] * 1000)}
+            "xy_mm": float(np.linalg.norm(best[:2]) * 1000), "z_mm": float(best[2] * 1000),
+            "x_mm": float(best[0] * 1000), "y_mm": float(best[1] * 1000)}
 
 
 def main(argv=None) -> dict:
@@ -57,6 +66,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=1000, help="first evaluation seed")
     p.add_argument("--s", type=int, default=10, help="executed steps per chunk")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--expert", action="store_true", help="the scripted expert drives (the checkpoint sets the env's views)")
     p.add_argument("--json", default=None, help="also write the episodes here")
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -68,16 +78,19 @@ def main(argv=None) -> dict:
     actor = gated_policy(policy, FixedHorizon(args.s, num_samples=1))
     rows = []
     for i in range(args.episodes):
-        row = episode(policy, actor, args.seed + i, args.s)
+        row = episode(policy, actor, args.seed + i, args.s, expert=args.expert)
         rows.append(row)
         print(f"seed {row['seed']}: reached {row['reached']!s:5} in {row['steps']:3d} steps; closest "
-              f"{row['closest_mm']:5.1f} mm (xy {row['xy_mm']:5.1f}, z {row['z_mm']:5.1f})", flush=True)
-    summary = {"checkpoint": args.checkpoint, "s": args.s, "episodes": rows,
+              f"{row['closest_mm']:5.1f} mm (xy {row['xy_mm']:5.1f}: x {row['x_mm']:5.1f}, y {row['y_mm']:5.1f}; "
+              f"z {row['z_mm']:5.1f})", flush=True)
+    summary = {"checkpoint": args.checkpoint, "driver": "expert" if args.expert else "policy", "s": args.s, "episodes": rows,
+               "mean_offset_xy_mm": [float(np.mean([r["x_mm"] for r in rows])), float(np.mean([r["y_mm"] for r in rows]))],
                "reach_rate": float(np.mean([r["reached"] for r in rows])),
                "median_xy_mm": float(np.median([r["xy_mm"] for r in rows])),
                "median_xy_failed_mm": float(np.median([r["xy_mm"] for r in rows if not r["reached"]] or [np.nan]))}
-    print(f"reached {summary['reach_rate']:.0%}; closest approach median xy {summary['median_xy_mm']:.1f} mm "
-          f"(failed episodes: {summary['median_xy_failed_mm']:.1f} mm)")
+    print(f"{summary['driver']}: reached {summary['reach_rate']:.0%}; closest approach median xy {summary['median_xy_mm']:.1f} mm "
+          f"(failed episodes: {summary['median_xy_failed_mm']:.1f} mm); mean offset (x, y) "
+          f"({summary['mean_offset_xy_mm'][0]:.2f}, {summary['mean_offset_xy_mm'][1]:.2f}) mm")
     if args.json:
         write_text_atomic(args.json, json.dumps(summary, indent=1))
     return summary

@@ -59,6 +59,9 @@ def test_pretraining_locates_the_objects_better_than_at_the_start(pretrained):
     root, trainer, before, result = pretrained
     for cam in keys.CAMERAS:
         assert result[f"val_localization_mm/{cam}"] < before[f"val_localization_mm/{cam}"]
+        # per task: here one task, so its rows are every held-out frame
+        assert result[f"val_localization_mm/needle_reach/{cam}"] == result[f"val_localization_mm/{cam}"]
+    assert trainer.val_tasks == {"needle_reach": (0, trainer.val_set.shape[0])}
     assert (root / "run" / STEM).is_file() and (root / "run" / "pretrain_checkpoint.pt").is_file()
 
 

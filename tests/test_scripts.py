@@ -92,6 +92,35 @@ def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
     # an untrained policy does not reach; the closest approach is a real distance, split into xy and z
     assert not row["reached"] and row["steps"] == 150
     assert row["closest_mm"] == pytest.approx((row["xy_mm"] ** 2 + row["z_mm"] ** 2) ** 0.5, rel=1e-6)
+    assert row["xy_mm"] == pytest.approx((row["x_mm"] ** 2 + row["y_mm"] ** 2) ** 0.5, rel=1e-6)
+    # the scripted expert on the same seed reaches, within a millimetre of the midpoint in xy
+    expert = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "8", "--expert", "--threads", "1"])
+    assert expert["driver"] == "expert" and expert["episodes"][0]["reached"] and expert["episodes"][0]["xy_mm"] < 1.5
+    assert expert["mean_offset_xy_mm"] == [expert["episodes"][0]["x_mm"], expert["episodes"][0]["y_mm"]]
+
+
+def test_demo_localization_measures_a_localization_policy(tmp_path, capsys, tiny_policy_config):
+    from tdhd_rl.collect import run as collect
+    from tdhd_rl.modules import make_policy, save_policy
+
+    collect(dict(suite="needle", tasks=["needle"], episodes_per_task=1, train_fraction=1.0, out_dir=str(tmp_path / "data"),
+                 image_size=[16, 16], seed=0, max_attempts=3, workers=1))
+    config = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], keypoints_per_view=4,
+                                localization_weight=1.0, localization_dim=9)
+    ckpt = save_policy(make_policy(config, tokenizer=TOKENIZER, seed=0), tmp_path / "p.pt")
+    script = load_script("demo_localization")
+    summary = script.main(["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train",
+                           "--episodes", "1", "--every", "4", "--threads", "1", "--json", str(tmp_path / "d.json")])
+    out = capsys.readouterr().out
+    assert "head xy error, reset" in out and "shift of the measured left TCP" in out
+    phases = summary["head_error_xy_mm"]
+    assert phases["reset"]["frames"] == 1 and phases["first stage"]["frames"] > 0 and phases["after it"]["frames"] > 0
+    assert all(len(p["median"]) == 3 for p in phases.values())  # one per camera
+    assert summary["aim_xy_mm"] and all(a["median_norm"] > 0 for a in summary["aim_xy_mm"].values())
+    assert len(summary["head_shift_ratio"]) == 3 and (tmp_path / "d.json").is_file()
+    ckpt = save_policy(make_policy(tiny_policy_config(), tokenizer=TOKENIZER, seed=0), tmp_path / "plain.pt")
+    with pytest.raises(SystemExit):  # no localization head
+        script.main(["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train"])
 
 
 def test_localization_error_degrades_the_expert_reach(tmp_path, capsys):

@@ -1,23 +1,28 @@
-"""Does an image policy read where the target is from its views, or from its own proprioception?
+"""How an image policy locates its target on demonstration frames, and how much it takes from its proprioception.
 
-Two measurements on a demonstration split's episodes (image policies with a localization
-head, ``policy=pi0_localize``):
+Three measurements on a demonstration split's episodes (image policies with a localization
+head, ``policy=pi0_localize``; the first stage is the reach, whose target is the suite's first
+tracked point, the needle midpoint):
 
-1. **The head's error by phase**: the xy error [mm] of each view's estimate of the suite's first
-   tracked point (the needle midpoint), at the reset frame, on the frames before the first stage
-   ends (the reach: the arm has not touched the object) and after it. After the grasp the object
-   moves with the instrument, so the proprioception alone places it: an error averaged over
-   whole episodes hides how well the views locate the object where that is what a reach needs.
-2. **The response to a shifted proprioception**: on frames of the first stage, the measured
+1. **The head's error by phase**: the xy error [mm] of each view's estimate of the first tracked
+   point at the reset frame, on the frames before the first stage ends (the arm has not touched
+   the object) and after it. After the grasp the object moves with the instrument, so the
+   proprioception alone places it: an error averaged over whole episodes hides how well the
+   views locate the object where that is what a reach needs.
+2. **The chunk's aim, open loop**: from every ``--every``-th frame within a chunk of the first
+   stage's end, the chunk's ``--side`` TCP target at the step where the expert's first stage
+   ends, against the expert's action there (xy, mm; signed mean and median of the norm), by how
+   many steps ahead that is. Closed loop, ``scripts/reach_approach.py`` measures the same
+   reach from the policy's own states.
+3. **The response to a shifted proprioception**: on frames of the first stage, the measured
    ``--side`` TCP position in ``("observation", "state")`` is moved by ``--shift-mm`` along x
    (nothing else: the views, the instruction and the joint angles are the frame's) and each
    view's estimate and the chunk (one noise, the same for both) are compared. A fixed exterior
    camera's estimate should not move; a chunk that aims at the object should not either. The
    ratio (shift of the output / shift of the input) is how much of a position the policy takes
-   from its proprioception: a policy that moves with it re-aims where its arm already is, which
-   closed loop is a self-confirming miss.
+   from its proprioception.
 
-    python scripts/proprioception_shortcut.py --checkpoint runs/image/needle_suite_w128/policy.pt \\
+    python scripts/demo_localization.py --checkpoint runs/image/needle_suite_w128/policy.pt \\
         --data-dir data/needle_img_suite --task needle --episodes 40
 """
 from __future__ import annotations
@@ -84,10 +89,19 @@ def main(argv=None) -> dict:
     cams = list(policy.config.cameras)
     errors = {"reset": [], "first stage": [], "after it": []}
     shift_head, shift_chunk = [], []
+    aim = {}  # steps ahead // 6 -> [(dx, dy)] mm
+    horizon = policy.config.horizon
     for path in files:
         ep = read_episode(path)
         stage = ep[keys.STAGE].numpy()
         end = int(np.argmax(stage > 0)) if (stage > 0).any() else len(stage)
+        if end < len(stage):  # the chunk's aim at the first stage's end, open loop
+            expert_end = ep[keys.ACTION][end, target:target + 2].numpy()
+            for t in range(max(0, end - horizon + 1), end, args.every):
+                torch.manual_seed(t)
+                with torch.no_grad():
+                    chunk = actor(ep[t].clone())[keys.CHUNK].numpy()
+                aim.setdefault((end - t) // 6, []).append((chunk[end - t, target:target + 2] - expert_end) * 1000)
         idx = list(range(0, len(ep), args.every))
         frames = ep[idx]
         err = np.linalg.norm(head_estimates(policy, frames) - frames[keys.OBJECT_LABELS][:, None, :2].numpy(), axis=-1) * 1000
@@ -111,6 +125,10 @@ def main(argv=None) -> dict:
     summary = {"checkpoint": args.checkpoint, "episodes": len(files), "cameras": cams,
                "head_error_xy_mm": {name: {"frames": len(e), "median": [round(float(v), 2) for v in np.median(e, 0)],
                                            "p90": [round(float(v), 2) for v in np.percentile(e, 90, 0)]} for name, e in errors.items() if e},
+               "aim_xy_mm": {f"{6 * b}-{6 * b + 5} steps ahead": {
+                   "frames": len(aim[b]), "signed_mean": [round(float(v), 2) for v in np.mean(aim[b], 0)],
+                   "median_norm": round(float(np.median(np.linalg.norm(aim[b], axis=-1))), 2),
+                   "p90_norm": round(float(np.percentile(np.linalg.norm(aim[b], axis=-1), 90)), 2)} for b in sorted(aim)},
                "head_shift_ratio": [round(float(v), 2) for v in np.median(shift_head, 0)],
                "chunk_shift_ratio": {"first_step": float(np.median([c[0] for c in shift_chunk])),
                                      "last_step": float(np.median([c[-1] for c in shift_chunk])),
@@ -118,6 +136,10 @@ def main(argv=None) -> dict:
     print(f"{args.checkpoint}: {len(files)} {args.split} episodes of {args.task}; cameras {cams}")
     for name, e in summary["head_error_xy_mm"].items():
         print(f"  head xy error, {name:11s} ({e['frames']:5d} frames): median {e['median']} mm, p90 {e['p90']} mm")
+    print(f"  the chunk's {args.side} target at the first stage's end vs the expert's (xy, open loop):")
+    for name, a in summary["aim_xy_mm"].items():
+        print(f"    {name:17s} ({a['frames']:4d} frames): median {a['median_norm']} mm, p90 {a['p90_norm']} mm, "
+              f"signed mean {a['signed_mean']} mm")
     print(f"  a {args.shift_mm:g} mm shift of the measured {args.side} TCP (x) moves, per mm:")
     print(f"    each view's estimate {summary['head_shift_ratio']}")
     c = summary["chunk_shift_ratio"]
