@@ -37,19 +37,9 @@ from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
 from tdhd_rl.data.dataset import episode_files
 from tdhd_rl.data.hdf5 import read_episode
-from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, tcp_position_dims
+from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, layout_start, tcp_position_dims
 from tdhd_rl.modules import load_policy
 from tdhd_rl.transforms import FixedHorizon, gated_policy
-
-
-def action_dim(name: str) -> int:
-    """The first dim of ``name`` (e.g. ``"left_pos"``) in the 14-D action."""
-    start = 0
-    for entry, size in ACTION_LAYOUT:
-        if entry == name:
-            return start
-        start += size
-    raise KeyError(name)
 
 
 def head_estimates(policy, frames) -> np.ndarray:
@@ -85,7 +75,7 @@ def main(argv=None) -> dict:
         p.error(f"no {args.split} episodes of task {args.task!r} under {args.data_dir}")
     actor = gated_policy(policy, FixedHorizon(policy.config.horizon, num_samples=1))
     dim = tcp_position_dims(args.side)[0]
-    target = action_dim(f"{args.side}_pos")  # its x in the action
+    target = layout_start(ACTION_LAYOUT, f"{args.side}_pos")  # its x in the action
     cams = list(policy.config.cameras)
     errors = {"reset": [], "first stage": [], "after it": []}
     shift_head, shift_chunk = [], []

@@ -9,7 +9,8 @@ Two resumable stages (docs/policy.md, "Localization pretraining"):
    trained on those frames alone with the localization loss the policy trains with
    (:func:`~tdhd_rl.modules.localization.localization_loss`), AdamW, cosine schedule; the
    held-out shards' median error [mm] of each view's estimate of the suite's first tracked point
-   is logged every ``eval_every`` steps. ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`)
+   is logged every ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``:
+   the reach's frames, the object not yet held, are where the views alone must locate it). ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`)
    starts a policy: ``python -m tdhd_rl.train policy=<the same group> init_stem=<out_dir>/stem.pt``.
 
 The head reads each view's keypoints and the proprioception normalized with the frames' own
@@ -135,7 +136,13 @@ class Pretrainer:
         if rendered:
             log.info("rendered %d shards into %s", rendered, cfg["frames_dir"])
         self.train_set, layout = load_frames(shard_files(cfg, "train"))
-        self.val_set, _ = load_frames(shard_files(cfg, "val"))
+        # the held-out frames task by task (the reach's frames, the object on the table, are where
+        # a view alone must locate it; after a grasp the proprioception places it too)
+        val_files = shard_files(cfg, "val")
+        parts = {task: load_frames([f for f in val_files if f.parent.name == task])[0] for task in cfg["tasks"]}
+        self.val_set = torch.cat(list(parts.values()))
+        bounds = torch.tensor([0, *(part.shape[0] for part in parts.values())]).cumsum(0).tolist()
+        self.val_tasks = {task: (bounds[i], bounds[i + 1]) for i, task in enumerate(parts)}  #: task -> its rows
         from tdhd_rl.envs.tasks import SUITES
 
         expected = tuple(tuple(e) for e in SUITES[cfg["suite"]].tracked_layout)
@@ -205,7 +212,8 @@ class Pretrainer:
     @torch.no_grad()
     def validation(self) -> dict:
         """``val_localization_mm/<camera>`` (median) and ``val_localization_p90_mm/<camera>`` of
-        each view's error on the suite's first tracked point, over the held-out frames."""
+        each view's error on the suite's first tracked point, over the held-out frames, and the
+        same per task (``val_localization_mm/<task>/<camera>``, ...)."""
         errors = []  # (GroupNorm, no dropout: training and evaluation modes compute alike)
         for start in range(0, self.val_set.shape[0], 256):
             batch = self.val_set[start:start + 256]
@@ -215,6 +223,9 @@ class Pretrainer:
         for v, cam in enumerate(self.config.cameras):
             metrics[f"val_localization_mm/{cam}"] = float(err[:, v].median())
             metrics[f"val_localization_p90_mm/{cam}"] = float(err[:, v].quantile(0.9))
+            for task, (start, end) in self.val_tasks.items():
+                metrics[f"val_localization_mm/{task}/{cam}"] = float(err[start:end, v].median())
+                metrics[f"val_localization_p90_mm/{task}/{cam}"] = float(err[start:end, v].quantile(0.9))
         return metrics
 
     def run(self, until: int | None = None) -> dict:
@@ -245,7 +256,8 @@ class Pretrainer:
                     self.logger.log_scalar(name, value, step=self.step)
                 last.update(metrics)
                 self.save(metrics)
-                bar.set_postfix(loss=f"{last['loss']:.4f}", val_mm=f"{min(metrics[k] for k in metrics if '_p90_' not in k):.2f}")
+                pooled = [metrics[f"val_localization_mm/{cam}"] for cam in self.config.cameras]
+                bar.set_postfix(loss=f"{last['loss']:.4f}", val_mm=f"{min(pooled):.2f}")
         bar.close()
         return {"step": self.step, **last}
 

@@ -7,6 +7,7 @@ from torchrl.envs import Compose, TransformedEnv
 from tdhd_rl import keys
 from tdhd_rl.envs import make_env
 from tdhd_rl.envs import ACTION_LAYOUT, STATE_LAYOUT
+from tdhd_rl.envs.tasks.spec import layout_start
 from tdhd_rl.modules import ActionFrame, FlowMatchingLoss, PolicyConfig, compute_stats, load_policy, make_policy, save_policy
 from tdhd_rl.transforms import ChunkExecutor, FixedHorizon, UnnormalizeChunk
 from tests.test_policy import TINY, TOKENIZER, observations
@@ -18,16 +19,8 @@ DELTA = {"delta_action_dims": POS_ACTION, "delta_state_dims": POS_STATE}
 
 def test_dims_are_the_tcp_positions_of_the_layouts():
     # the dims conf/policy/pi0.yaml names are the left/right TCP positions of both layouts
-    def offsets(layout, name):
-        start = 0
-        for key, n in layout:
-            if key == name:
-                return start
-            start += n
-        raise KeyError(name)
-
-    assert POS_ACTION == (*range(offsets(ACTION_LAYOUT, "left_pos"), 3), *range(offsets(ACTION_LAYOUT, "right_pos"), 10))
-    tcp = offsets(STATE_LAYOUT, keys.TCP_POSE)
+    assert POS_ACTION == (*range(layout_start(ACTION_LAYOUT, "left_pos"), 3), *range(layout_start(ACTION_LAYOUT, "right_pos"), 10))
+    tcp = layout_start(STATE_LAYOUT, keys.TCP_POSE)
     assert POS_STATE == (tcp, tcp + 1, tcp + 2, tcp + 6, tcp + 7, tcp + 8)
 
 

@@ -22,7 +22,7 @@ from tdhd_rl import keys
 from tdhd_rl.observation import mode_parts
 from tdhd_rl.envs.platform import ARMS, JAW_LIMIT, SceneConfig
 
-__all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "task_specs", "tcp_position_dims"]
+__all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "layout_start", "task_specs", "tcp_position_dims"]
 
 REACH_TOLERANCE = 0.005  #: [m] TCP to the target point (needle midpoint, lesion point) of a reach
 
@@ -39,6 +39,20 @@ ACTION_LAYOUT = (
 STATE_LAYOUT = ((keys.JOINT_POS, 12), (keys.TCP_POSE, 12), (keys.INSTRUMENT, 4))
 
 
+def layout_start(layout, name) -> int:
+    """The first dim of entry ``name`` of a ``((name, size), ...)`` layout.
+
+    >>> layout_start(ACTION_LAYOUT, "right_pos"), layout_start(STATE_LAYOUT, keys.TCP_POSE)
+    (7, 12)
+    """
+    start = 0
+    for entry, size in layout:
+        if entry == name:
+            return start
+        start += size
+    raise KeyError(f"{name!r} is not an entry of the layout {[entry for entry, _ in layout]}.")
+
+
 def tcp_position_dims(side: str) -> tuple[int, int, int]:
     """The ``("observation", "state")`` dims of ``side``'s measured TCP position (``"left"``,
     ``"right"``): :data:`STATE_LAYOUT`'s TCP poses are per arm position (3) + rotation vector (3).
@@ -48,12 +62,7 @@ def tcp_position_dims(side: str) -> tuple[int, int, int]:
     """
     if side not in ("left", "right"):
         raise ValueError(f"side must be 'left' or 'right', got {side!r}.")
-    start = 0
-    for key, n in STATE_LAYOUT:
-        if key == keys.TCP_POSE:
-            break
-        start += n
-    first = start + 6 * ("left", "right").index(side)
+    first = layout_start(STATE_LAYOUT, keys.TCP_POSE) + 6 * ("left", "right").index(side)
     return (first, first + 1, first + 2)
 #: the clamps of the safety layer, reported at ("safety", <flag>)
 SAFETY_FLAGS = ("workspace", "velocity", "jaw")
