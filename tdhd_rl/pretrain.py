@@ -259,6 +259,8 @@ class Pretrainer:
                 pooled = [metrics[f"val_localization_mm/{cam}"] for cam in self.config.cameras]
                 bar.set_postfix(loss=f"{last['loss']:.4f}", val_mm=f"{min(pooled):.2f}")
         bar.close()
+        if not last:  # nothing left to train (a finished run re-run): its held-out errors as they are
+            last.update(self.validation())
         return {"step": self.step, **last}
 
 

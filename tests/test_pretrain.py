@@ -69,6 +69,8 @@ def test_a_rerun_keeps_the_shards_and_resumes(pretrained):
     root, _, _, _ = pretrained
     shard = frame_shard_path(root / "frames", "needle_reach", 0)
     stamp = shard.stat().st_mtime_ns
+    done = Pretrainer(pretrain_cfg(root)).run()  # a finished run re-run: no step, its held-out errors
+    assert done["step"] == 40 and "loss" not in done and done["val_localization_mm/needle_reach/exterior"] > 0
     again = Pretrainer(pretrain_cfg(root, steps=41))
     assert again.step == 40 and shard.stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match=r"rendered with other settings.*render_probability"):
