@@ -19,6 +19,7 @@ its training goes on with the localization loss, so the head adapts to the diffe
 """
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -118,9 +119,10 @@ def render(cfg) -> int:
     return len(jobs)
 
 
-def shard_files(cfg, split: str) -> list[Path]:
-    return [frame_shard_path(cfg["frames_dir"], task, i) for task in cfg["tasks"] for i in range(cfg["shards_per_task"])
-            if shard_split(i, cfg["shards_per_task"], cfg["train_fraction"]) == split]
+def shard_files(cfg, split: str, tasks=None) -> list[Path]:
+    """The shards of ``split`` of ``tasks`` (default: the run's), task by task."""
+    return [frame_shard_path(cfg["frames_dir"], task, i) for task in (cfg["tasks"] if tasks is None else tasks)
+            for i in range(cfg["shards_per_task"]) if shard_split(i, cfg["shards_per_task"], cfg["train_fraction"]) == split]
 
 
 class Pretrainer:
@@ -138,11 +140,10 @@ class Pretrainer:
         self.train_set, layout = load_frames(shard_files(cfg, "train"))
         # the held-out frames task by task (the reach's frames, the object on the table, are where
         # a view alone must locate it; after a grasp the proprioception places it too)
-        val_files = shard_files(cfg, "val")
-        parts = {task: load_frames([f for f in val_files if f.parent.name == task])[0] for task in cfg["tasks"]}
-        self.val_set = torch.cat(list(parts.values()))
-        bounds = torch.tensor([0, *(part.shape[0] for part in parts.values())]).cumsum(0).tolist()
-        self.val_tasks = {task: (bounds[i], bounds[i + 1]) for i, task in enumerate(parts)}  #: task -> its rows
+        parts = [load_frames(shard_files(cfg, "val", [task]))[0] for task in cfg["tasks"]]
+        self.val_set = torch.cat(parts)
+        ends = list(itertools.accumulate(part.shape[0] for part in parts))
+        self.val_tasks = {task: (end - part.shape[0], end) for task, part, end in zip(cfg["tasks"], parts, ends)}  #: task -> its rows
         from tdhd_rl.envs.tasks import SUITES
 
         expected = tuple(tuple(e) for e in SUITES[cfg["suite"]].tracked_layout)
