@@ -52,6 +52,7 @@ __all__ = [
     "LEFT_WRIST",
     "NOISE",
     "NOISE_IN",
+    "OBJECT_ESTIMATE",
     "OBSERVATION",
     "PRIVILEGED",
     "RENDER",
@@ -91,6 +92,10 @@ SAMPLES = (VLA_ACTION_KEY, "samples")
 NOISE = (VLA_ACTION_KEY, "noise")
 #: optional noise to integrate instead of drawing one, [*B, K, H, A] (reproducibility, tests).
 NOISE_IN = (VLA_ACTION_KEY, "noise_in")
+#: the policy's own estimate of the tracked layout (the localization head's, averaged over
+#: ``PolicyConfig.estimate_cameras``), float [*B, D], metres: the reference of a chunk predicted
+#: in the estimated object frame (``delta_reference="estimate"``), which the unnormalizer adds back.
+OBJECT_ESTIMATE = (VLA_ACTION_KEY, "object_estimate")
 #: number of leading chunk actions to execute, int64 [*B] (written by a horizon strategy).
 EXEC_LEN = (VLA_ACTION_KEY, "exec_len")
 #: step-wise divergence between the sampled trajectories, float [*B, H] (TDHDTransform, FixedHorizon).

@@ -186,14 +186,14 @@ class Trainer:
         return tracked
 
     def _resolve_object_frame(self, policy_cfg: dict) -> None:
-        """``delta_reference="object"`` with no ``delta_state_dims``, ``relative_tracked`` with no
+        """``delta_reference="object"`` (or ``"estimate"``) with no ``delta_state_dims``, ``relative_tracked`` with no
         dims: the suite's object frame (:meth:`~tdhd_rl.envs.tasks.suite.Suite.object_frame_dims`,
         :meth:`~tdhd_rl.envs.tasks.suite.Suite.relative_dims`), checked against the layout the
         demonstrations record."""
         from tdhd_rl.envs.tasks import SUITES
 
         suite = SUITES[self.cfg["suite"]]
-        wants_frame = policy_cfg.get("delta_reference", "state") == "object" and not policy_cfg.get("delta_state_dims")
+        wants_frame = policy_cfg.get("delta_reference", "state") in ("object", "estimate") and not policy_cfg.get("delta_state_dims")
         wants_relative = policy_cfg.get("relative_tracked") and not policy_cfg.get("relative_state_dims")
         if not (wants_frame or wants_relative):
             return

@@ -50,7 +50,7 @@ def test_round_trip_against_the_tracked_state_and_its_absence_is_named():
 
 @pytest.mark.parametrize("fields, match", [
     ({"delta_reference": "object", "observation": "image"}, r"delta_reference='object'.*needs 'state'.*observation='image'"),
-    ({"delta_reference": "tracked", "observation": "state", "tracked_dim": D}, r"delta_reference must be one of \('state', 'object'\), got 'tracked'"),
+    ({"delta_reference": "tracked", "observation": "state", "tracked_dim": D}, r"delta_reference must be one of \('state', 'object', 'estimate'\), got 'tracked'"),
     ({"delta_reference": "object", "observation": "state", "tracked_dim": D, "delta_action_dims": (0,), "delta_state_dims": (D,)},
      rf"delta_state_dims must be indices in \[0, {D}\), got \[{D}\]"),
 ])

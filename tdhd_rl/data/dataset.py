@@ -157,12 +157,13 @@ class EpisodeDataset:
         return data[keys.CHUNK][..., 0, :]
 
     def delta_targets(self, action_frame, *, instructions: bool = False):
-        """Every valid chunk step relative to its sample's state or tracked object state
-        (``action_frame.to_delta``), for the statistics of a delta-action policy: ``[N_valid, A]``.
+        """Every valid chunk step relative to its sample's state or tracked object state (or, for
+        the estimated object frame, its object labels) (``action_frame.to_delta``), for the statistics of a delta-action policy: ``[N_valid, A]``.
         With ``instructions=True`` also the instruction of each (the sample's index in
         :attr:`instructions`, ``[N_valid]``), for per-stage statistics."""
         data = self.buffer[:]
-        tracked = data.get(keys.TRACKED, None)
+        # the estimated object frame's statistics: against the labels its estimate is trained on
+        tracked = data.get(keys.OBJECT_LABELS if action_frame.reference == "estimate" else keys.TRACKED, None)
         chunk = action_frame.to_delta(data[keys.CHUNK].float(), data[keys.STATE].float(),
                                       None if tracked is None else tracked.float())
         valid = ~data[keys.ACTION_IS_PAD]

@@ -70,8 +70,14 @@ class PolicyConfig:
     #: or ``"object"``, the tracked object state (``("observation", "tracked")``; needs "state" in
     #: :attr:`observation`): each arm's TCP targets relative to a tracked point.
     #: ``python -m tdhd_rl.train`` fills empty ``delta_state_dims`` from the suite's
-    #: :attr:`~tdhd_rl.envs.tasks.suite.Suite.object_frame` (docs/policy.md, "Action frames")
+    #: :attr:`~tdhd_rl.envs.tasks.suite.Suite.object_frame` (docs/policy.md, "Action frames").
+    #: ``"estimate"``: the object frame against the policy's own estimate of the tracked layout
+    #: (an image policy's localization head, averaged over :attr:`estimate_cameras`), which the
+    #: prefix also reads as one token (docs/policy.md, "The estimated object frame")
     delta_reference: str = "state"
+    #: ``delta_reference="estimate"``: the cameras whose head estimates are averaged into the
+    #: reference (empty: every camera)
+    estimate_cameras: tuple[str, ...] = ()
     #: the groups the policy reads: "image" (camera views), "state" (tracked object state,
     #: ``("observation", "tracked")``) or "image+state"; instruction and proprioception always
     observation: str = "image"
@@ -119,7 +125,7 @@ class PolicyConfig:
     #: keypoints (``keypoints_per_view > 0``) and the proprioception and predicts where the
     #: suite's objects are (``("labels", "objects")``, recorded with the demonstrations), so the
     #: keypoints the prefix encoder feeds the transformer are trained to locate them. Training
-    #: only: inference never calls the head
+    #: only (inference never calls the head) unless ``delta_reference="estimate"``
     localization_weight: float = 0.0
     #: D of ``("labels", "objects")`` (python -m tdhd_rl.train takes it from the dataset when None)
     localization_dim: int | None = None
@@ -183,7 +189,9 @@ class PolicyConfig:
         if self.delta_reference == "object" and not self.reads_state:
             raise ValueError(f"delta_reference='object' predicts actions relative to {keys.TRACKED}: it needs 'state' in "
                              f"the observation mode, got observation={self.observation!r}.")
-        reference_size = self.state_dim if self.delta_reference == "state" else self.tracked_dim
+        self._check_localization()
+        self._check_estimate()
+        reference_size = {"state": self.state_dim, "object": self.tracked_dim, "estimate": self.localization_dim}[self.delta_reference]
         # two action dims may share a reference (both arms relative to the needle midpoint)
         for name, dims, size, distinct in (("delta_action_dims", self.delta_action_dims, self.action_dim, True),
                                            ("delta_state_dims", self.delta_state_dims, reference_size, False)):
@@ -207,7 +215,6 @@ class PolicyConfig:
         if self.diffusion and self.num_steps > self.diffusion_timesteps:
             raise ValueError(f"num_steps={self.num_steps} DDIM steps need at least as many DDPM timesteps, got "
                              f"diffusion_timesteps={self.diffusion_timesteps}.")
-        self._check_localization()
 
     def _check_localization(self) -> None:
         weight = self.localization_weight
@@ -229,6 +236,31 @@ class PolicyConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"localization_weight > 0 needs {name}, a positive integer (python -m tdhd_rl.train "
                                  f"takes localization_dim from the dataset's {keys.OBJECT_LABELS}), got {value!r}.")
+
+    def _check_estimate(self) -> None:
+        self.estimate_cameras = tuple(self.estimate_cameras)
+        if self.delta_reference != "estimate":
+            if self.estimate_cameras:
+                raise ValueError(f"estimate_cameras={list(self.estimate_cameras)} are only read with delta_reference='estimate', "
+                                 f"got delta_reference={self.delta_reference!r}.")
+            return
+        if not self.localization:
+            raise ValueError("delta_reference='estimate' predicts actions relative to the localization head's estimate: it "
+                             "needs the head (localization_weight > 0, e.g. policy=pi0_localize).")
+        unknown = [c for c in self.estimate_cameras if c not in self.cameras]
+        if unknown or len(set(self.estimate_cameras)) != len(self.estimate_cameras):
+            raise ValueError(f"estimate_cameras must be distinct cameras of the policy {list(self.cameras)}, got "
+                             f"{list(self.estimate_cameras)}.")
+
+    @property
+    def estimate_views(self) -> tuple[int, ...]:
+        """The indices into :attr:`cameras` of the views averaged into the estimated reference."""
+        return tuple(self.cameras.index(c) for c in self.estimate_cameras) or tuple(range(len(self.cameras)))
+
+    @property
+    def estimate_tokens(self) -> int:
+        """Prefix tokens of the object estimate (1 with ``delta_reference="estimate"``, else 0)."""
+        return int(self.delta_reference == "estimate")
 
     @property
     def method(self) -> str:

@@ -123,7 +123,7 @@ def stats_group(tensordict, instructions, *, where: str = ""):
 
 
 #: what the relative dims of an :class:`ActionFrame` are relative to
-FRAME_REFERENCES = ("state", "object")
+FRAME_REFERENCES = ("state", "object", "estimate")
 
 
 class ActionFrame(nn.Module):
@@ -142,6 +142,11 @@ class ActionFrame(nn.Module):
     :attr:`~tdhd_rl.envs.tasks.suite.Suite.object_frame`, e.g. the needle midpoint), the frame an
     object-centric policy predicts in: a grasp at the object is the same target wherever the
     object lies.
+
+    ``reference="estimate"``: the object frame with the policy's own estimate of the tracked
+    layout in place of the tracker's (``("vla_action", "object_estimate")``, written by an image
+    policy's localization head; the ``tracked`` argument carries it): an image policy that aims at
+    where it sees the needle, not near where its arm already is.
     """
 
     def __init__(self, action_dims=(), state_dims=(), reference: str = "state"):
@@ -160,10 +165,10 @@ class ActionFrame(nn.Module):
 
     @property
     def reference_key(self):
-        """Where the reference is read: ``keys.STATE`` or ``keys.TRACKED``."""
+        """Where the reference is read: ``keys.STATE``, ``keys.TRACKED`` or ``keys.OBJECT_ESTIMATE``."""
         from tdhd_rl import keys
 
-        return keys.STATE if self.reference == "state" else keys.TRACKED
+        return {"state": keys.STATE, "object": keys.TRACKED, "estimate": keys.OBJECT_ESTIMATE}[self.reference]
 
     def _pick(self, state, tracked):
         ref = state if self.reference == "state" else tracked
@@ -183,8 +188,8 @@ class ActionFrame(nn.Module):
         return offset
 
     def to_delta(self, chunk: torch.Tensor, state: torch.Tensor | None, tracked: torch.Tensor | None = None) -> torch.Tensor:
-        """Absolute chunk ``[*B, H, A]`` -> relative to the reference (``state`` ``[*B, S]`` or
-        ``tracked`` ``[*B, D]``)."""
+        """Absolute chunk ``[*B, H, A]`` -> relative to the reference (``state`` ``[*B, S]``, or
+        ``tracked`` ``[*B, D]``: the tracked object state or, ``reference="estimate"``, its estimate)."""
         return chunk if self.is_absolute else chunk - self._offset(chunk, self._pick(state, tracked))
 
     def to_absolute(self, chunk: torch.Tensor, state: torch.Tensor | None, tracked: torch.Tensor | None = None) -> torch.Tensor:

@@ -43,12 +43,18 @@ class FlowMatchingPolicy(TensorDictSequential):
     """
 
     def __init__(self, config: PolicyConfig, encoder: PrefixEncoder, sampler: FlowMatchingSampler, action_normalizer: Normalizer):
-        super().__init__(encoder, sampler, selected_out_keys=list(sampler.out_keys))
+        super().__init__(encoder, sampler, selected_out_keys=self._outputs(encoder, sampler))
         self.config = config
         self.action_normalizer = action_normalizer
         #: which action dims are predicted relative to the state or the tracked object
         #: (``config.delta_action_dims``, ``config.delta_reference``)
         self.action_frame = ActionFrame(config.delta_action_dims, config.delta_state_dims, config.delta_reference)
+
+    @staticmethod
+    def _outputs(encoder: PrefixEncoder, sampler) -> list:
+        """What the policy returns: the sampler's outputs, and the object estimate a chunk in the
+        estimated object frame is relative to (the unnormalizer reads it)."""
+        return list(sampler.out_keys) + ([keys.OBJECT_ESTIMATE] if keys.OBJECT_ESTIMATE in encoder.out_keys else [])
 
     @property
     def encoder(self) -> PrefixEncoder:
@@ -113,8 +119,9 @@ class FlowMatchingPolicy(TensorDictSequential):
         self.sampler.set_clean_estimates(keys.CLEAN_ESTIMATES in extra)
         # the sequence returns only its selected keys (the sampler's): the estimates travel when
         # asked for, and a policy asked for nothing new keeps its keys untouched
-        if list(self.out_keys) != list(self.sampler.out_keys):
-            self.out_keys = list(self.sampler.out_keys)
+        outputs = self._outputs(self.encoder, self.sampler)
+        if list(self.out_keys) != outputs:
+            self.out_keys = outputs
         return self
 
     @property
@@ -223,8 +230,9 @@ class FlowMatchingLoss(nn.Module):
     ``config.prediction = "sample"``, the clean chunk ``A`` itself), MSE over the valid chunk
     steps: ``"action_is_pad"`` marks the steps past an episode end, which repeat the
     episode's last action as expert input and are left out of the loss. With delta actions
-    (``config.delta_action_dims``) the target is taken relative to ``("observation", "state")``.
-    ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
+    (``config.delta_action_dims``) the target is taken relative to the frame's reference: the
+    measured state, the tracked object, or (``delta_reference="estimate"``) the encoder's object
+    estimate for this sample. ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
 
     Reads the observation keys, ``("vla_action", "chunk")`` (unnormalized target actions
     ``[B, H, A]``) and optionally ``"action_is_pad"`` ``[B, H]``; returns ``TensorDict(loss=...)``.
@@ -288,8 +296,9 @@ class FlowMatchingLoss(nn.Module):
         policy = self.policy
         head = policy.encoder.localization_head
         td = policy.encoder(self._encoder_inputs(batch), keypoints=head is not None)
-        chunk = policy.action_frame.to_delta(batch.get(keys.CHUNK).float(), batch.get(keys.STATE, None),
-                                             batch.get(keys.TRACKED, None))
+        # the frame's reference: the measured state, the tracked object or the encoder's estimate of it
+        reference = td.get(keys.OBJECT_ESTIMATE) if policy.action_frame.reference == "estimate" else batch.get(keys.TRACKED, None)
+        chunk = policy.action_frame.to_delta(batch.get(keys.CHUNK).float(), batch.get(keys.STATE, None), reference)
         group = stats_group(batch, policy.config.stats_instructions, where="FlowMatchingLoss")
         target = policy.action_normalizer.normalize(chunk, group)  # [B, H, A]
         n = target.shape[0]

@@ -138,8 +138,10 @@ class PrefixEncoder(TensorDictModuleBase):
     ``("observation", "image", <camera>)`` uint8 ``[*B, 3, H, W]`` for each configured camera
     (``"image"``) and ``("observation", "tracked")`` ``[*B, D]`` with, if present,
     ``("observation", "tracked_valid")`` ``[*B, 1]`` (``"state"``). Writes ``("policy",
-    "prefix_kv")``, ``("policy", "prefix_mask")`` and ``("policy", "state")`` (normalized). The
-    prefix is ``[image tokens | text tokens | tracked tokens | pi05 state tokens]``, the groups
+    "prefix_kv")``, ``("policy", "prefix_mask")`` and ``("policy", "state")`` (normalized), and
+    with ``delta_reference="estimate"`` the localization head's object estimate at
+    ``("vla_action", "object_estimate")`` (:meth:`object_estimate`). The prefix is ``[image
+    tokens | estimate token | text tokens | tracked tokens | pi05 state tokens]``, the groups
     the mode lacks left out; without images no conv stem is built. An optional
     ``pretrained_stem`` (an ``nn.Module`` mapping ``[N, 3, H, W]`` uint8 to ``[N, tokens,
     width]``, loaded from local files) replaces the conv stem.
@@ -219,14 +221,21 @@ class PrefixEncoder(TensorDictModuleBase):
             raise ValueError("label_normalizer given but the config has no localization head (localization_weight = 0).")
         else:
             self.localization_head = None
+        if cfg.estimate_tokens:
+            #: the estimated object frame (``delta_reference="estimate"``): the head's estimate,
+            #: normalized, as one prefix token
+            self.estimate_embed = nn.Linear(cfg.localization_dim, cfg.width)
+            self.out_keys.append(keys.OBJECT_ESTIMATE)
+        else:
+            self.estimate_embed = None
 
     @property
     def num_prefix_tokens(self) -> int:
         """T_p: image tokens (``"image"`` modes) + ``max_text_tokens`` + tracked tokens
         (``"state"`` modes) + the pi05 state tokens."""
         cfg = self.config
-        return (len(cfg.cameras) * self.image_tokens * cfg.reads_image + cfg.max_text_tokens + cfg.tracked_tokens
-                + cfg.relative_tokens                + (cfg.state_dim if cfg.variant == "pi05" else 0))
+        return (len(cfg.cameras) * self.image_tokens * cfg.reads_image + cfg.estimate_tokens + cfg.max_text_tokens
+                + cfg.tracked_tokens + cfg.relative_tokens + (cfg.state_dim if cfg.variant == "pi05" else 0))
 
     def _images(self, tensordict: TensorDictBase, batch: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         cfg, views = self.config, []
@@ -269,6 +278,14 @@ class PrefixEncoder(TensorDictModuleBase):
             tokens = torch.cat([tokens, self.relative_embed(self.relative_normalizer.normalize(relative), valid)], dim=1)
         return tokens
 
+    def object_estimate(self, points: torch.Tensor, norm_state: torch.Tensor) -> torch.Tensor:
+        """The estimated object frame's reference: the localization head's estimate from each
+        view's keypoints ``[N, V, K, 2]``, averaged over ``config.estimate_views``, ``[N, D]`` in
+        the labels' normalized units. Detached: the head is trained by the localization loss
+        alone, so the action loss cannot move the reference it is measured against."""
+        views = list(self.config.estimate_views)
+        return self.localization_head(points, norm_state)[:, views].mean(1).detach()
+
     def forward(self, tensordict: TensorDictBase, *, keypoints: bool = False) -> TensorDictBase:
         """Write the prefix KV cache, its mask and the normalized state; with ``keypoints=True``
         also each view's spatial-softmax keypoints at ``("policy", "keypoints")`` (what the
@@ -286,16 +303,22 @@ class PrefixEncoder(TensorDictModuleBase):
         ids = ids[:, : cfg.max_text_tokens]
         parts, masks = [], []
         points = None
+        norm_state = self.state_normalizer.normalize(state)
         if cfg.reads_image:
             image_tokens, points = self._images(tensordict, n)
             parts.append(image_tokens)
             masks.append(torch.ones(n, len(cfg.cameras) * self.image_tokens, dtype=torch.bool, device=state.device))
+        if self.estimate_embed is not None:
+            estimate = self.object_estimate(points, norm_state)  # [N, D], normalized
+            parts.append(self.estimate_embed(estimate).unsqueeze(1))
+            masks.append(torch.ones(n, 1, dtype=torch.bool, device=state.device))
+            estimate = self.localization_head.normalizer.unnormalize(estimate)
+            tensordict.set(keys.OBJECT_ESTIMATE, estimate.reshape(*batch_shape, estimate.shape[-1]))
         parts.append(self.text_embed(ids) + self.text_pos[: ids.shape[1]])
         masks.append(ids != 0)
         if cfg.reads_state:
             parts.append(self._tracked(tensordict, state))
             masks.append(torch.ones(n, cfg.tracked_tokens + cfg.relative_tokens, dtype=torch.bool, device=state.device))
-        norm_state = self.state_normalizer.normalize(state)
         if cfg.variant == "pi05":
             # pi0.5 puts the state in the prompt as discretized tokens (256 bins over [-1, 1])
             bins = ((norm_state.clamp(-1, 1) + 1) / 2 * (cfg.state_bins - 1)).round().long()

@@ -21,10 +21,11 @@ class UnnormalizeChunk(Transform):
     ``Compose(ChunkExecutor(horizon=H), UnnormalizeChunk(normalizer), TDHDTransform(...))``.
 
     A policy trained with delta actions (``PolicyConfig.delta_action_dims``) predicts some dims
-    relative to the state it observed (or to the tracked object state, ``delta_reference="object"``);
-    ``action_frame`` adds that reference (read at ``state_key`` / ``tracked_key`` from the same
-    tensordict, the observation the chunk was predicted from) back, so the executed chunk is
-    absolute either way.
+    relative to the state it observed (or to the tracked object state, ``delta_reference="object"``,
+    or to its own estimate of it, ``"estimate"``); ``action_frame`` adds that reference (read at
+    ``state_key`` / ``tracked_key`` / ``estimate_key`` from the same tensordict, the observation
+    the chunk was predicted from and the policy's output) back, so the executed chunk is absolute
+    either way.
 
     Args:
         normalizer: a :class:`tdhd_rl.modules.normalization.Normalizer` (``policy.action_normalizer``).
@@ -37,10 +38,12 @@ class UnnormalizeChunk(Transform):
             the row of the instruction in its tensordict.
         state_key: where the observed state is. Defaults to ``("observation", "state")``.
         tracked_key: where the tracked object state is. Defaults to ``("observation", "tracked")``.
+        estimate_key: where the policy's object estimate is. Defaults to ``("vla_action", "object_estimate")``.
     """
 
     def __init__(self, normalizer, *, action_frame=None, instructions=(), chunk_key: NestedKey = keys.CHUNK,
-                 state_key: NestedKey = keys.STATE, tracked_key: NestedKey = keys.TRACKED):
+                 state_key: NestedKey = keys.STATE, tracked_key: NestedKey = keys.TRACKED,
+                 estimate_key: NestedKey = keys.OBJECT_ESTIMATE):
         super().__init__()
         self.normalizer = normalizer
         self.instructions = tuple(instructions)
@@ -52,17 +55,17 @@ class UnnormalizeChunk(Transform):
         self.chunk_key = chunk_key
         self.state_key = state_key
         self.tracked_key = tracked_key
+        self.estimate_key = estimate_key
 
     def _reference(self, tensordict: TensorDictBase):
         if self.action_frame is None or self.action_frame.is_absolute:
             return None
-        key = self.state_key if self.action_frame.reference == "state" else self.tracked_key
+        reference = self.action_frame.reference
+        key = {"state": self.state_key, "object": self.tracked_key, "estimate": self.estimate_key}[reference]
         ref = tensordict.get(key, None)
         if ref is None:
-            raise KeyError(
-                f"UnnormalizeChunk: the policy predicts actions relative to the {self.action_frame.reference}; "
-                f"it needs the observed {self.action_frame.reference} at {key!r}."
-            )
+            what = "the policy's object estimate of the same call" if reference == "estimate" else f"the observed {reference}"
+            raise KeyError(f"UnnormalizeChunk: the policy predicts actions relative to the {reference}; it needs {what} at {key!r}.")
         return ref
 
     def to_env_space(self, chunk, tensordict: TensorDictBase):
