@@ -11,6 +11,15 @@ end-point error that ``scripts/open_loop_error.py`` measures for a policy, and p
 
     python scripts/localization_error.py --sigmas-mm 0 1 2 3 4 5 --episodes 50 --s 10 \
         --plot docs/results/reach_vs_localization_error.png --band-mm 3.6 6.0
+
+``--checkpoint`` replaces the drawn error by a trained image policy's own: every ``--s`` steps
+the views are rendered and the policy's localization head estimates the midpoint (averaged over
+``--cameras``), and the expert's grasp point is displaced by that estimate's xy error. What the
+reach would be if the policy aimed exactly where its head says (the estimated object frame's
+ceiling, ``delta_reference="estimate"``):
+
+    python scripts/localization_error.py --checkpoint runs/image/needle_suite_w128/policy.pt \
+        --cameras left_wrist --episodes 60 --s 25
 """
 from __future__ import annotations
 
@@ -51,6 +60,61 @@ def episode(seed: int, sigma: float, s: int, persistent: bool) -> dict:
     reached = bool(td[keys.SUCCESS, "reach"])
     env.close()
     return {"seed": seed, "reached": reached, "steps": steps}
+
+
+def head_episode(seed: int, policy, cameras: list[str], s: int) -> dict:
+    """One ``needle_reach`` episode of the expert believing ``policy``'s localization head, whose
+    estimate of the midpoint (the mean over ``cameras``) is read off the views every ``s`` steps."""
+    head = policy.encoder.localization_head
+    views = [policy.config.cameras.index(c) for c in cameras] or list(range(len(policy.config.cameras)))
+    env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size),
+                   observation=policy.observation)
+    td = env.reset()
+    offset, errors, steps = np.zeros(2), [], 0
+    while not td[keys.DONE]:
+        if steps % s == 0:  # this observation was rendered: locate the needle in it
+            with torch.no_grad():
+                enc = policy.encoder(td.unsqueeze(0).select(*policy.encoder.in_keys, strict=False), keypoints=True)
+                estimate = head.normalizer.unnormalize(head(enc.get(keys.KEYPOINTS), enc.get(keys.NORM_STATE))[:, views].mean(1))
+            midpoint = env.scene.needle_point(0.0)[0]
+            offset = estimate[0, :2].numpy() - np.asarray(midpoint)[:2]
+            errors.append(float(np.linalg.norm(offset)) * 1000.0)
+        priv = {k: v.numpy().copy() for k, v in td.get(keys.PRIVILEGED).items()}
+        priv["left_grasp_point"][:2] += offset
+        # render only the observations the next replan reads
+        td.set(keys.ACTION, torch.as_tensor(suite_expert_action(priv))).set(keys.RENDER, torch.tensor((steps + 1) % s == 0))
+        td = env.step(td)["next"]
+        steps += 1
+    reached = bool(td[keys.SUCCESS, "reach"])
+    env.close()
+    return {"seed": seed, "reached": reached, "steps": steps, "errors_mm": errors}
+
+
+def run_head(args) -> dict:
+    """``--checkpoint``: the reach of the expert aiming where the policy's head locates the needle."""
+    from tqdm import tqdm
+
+    from tdhd_rl.modules import load_policy
+
+    policy = load_policy(args.checkpoint).eval()
+    if policy.encoder.localization_head is None:
+        raise SystemExit(f"--checkpoint {args.checkpoint}: the policy has no localization head (localization_weight = 0).")
+    unknown = [c for c in args.cameras if c not in policy.config.cameras]
+    if unknown:
+        raise SystemExit(f"--cameras {unknown}: not among the policy's cameras {list(policy.config.cameras)}.")
+    episodes = [head_episode(args.seed + i, policy, args.cameras, args.s) for i in tqdm(range(args.episodes), leave=False)]
+    hits = sum(e["reached"] for e in episodes)
+    errors = [x for e in episodes for x in e["errors_mm"]]
+    row = {"checkpoint": args.checkpoint, "cameras": args.cameras or list(policy.config.cameras), "s": args.s, "seed": args.seed,
+           "episodes": args.episodes, "reached": hits, "reach_rate": hits / args.episodes,
+           "ci": list(wilson_interval(hits, args.episodes)), "median_error_mm": float(np.median(errors)),
+           "p90_error_mm": float(np.percentile(errors, 90)), "episodes_detail": episodes}
+    print(f"expert aiming at the head's estimate ({'+'.join(row['cameras'])}, re-read every {args.s} steps): reached "
+          f"{hits}/{args.episodes} = {row['reach_rate']:.0%} [{row['ci'][0]:.0%}, {row['ci'][1]:.0%}]; the estimate's xy error "
+          f"at the replans median {row['median_error_mm']:.2f} mm, p90 {row['p90_error_mm']:.2f} mm", flush=True)
+    if args.json:
+        write_text_atomic(args.json, json.dumps(row, indent=1))
+    return row
 
 
 def plot(results: dict[str, list[dict]], path: str, s: int, episodes: int, band: list[float] | None = None) -> None:
@@ -94,11 +158,17 @@ def main(argv=None) -> dict:
     p.add_argument("--plot", default=None, help="a PNG of reach rate against the median error")
     p.add_argument("--band-mm", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                    help="shade this range of median errors on the plot (e.g. what checkpoints measure)")
+    p.add_argument("--checkpoint", default=None,
+                   help="instead of drawn errors: the error of this image policy's localization head, read every --s steps")
+    p.add_argument("--cameras", nargs="*", default=[], help="with --checkpoint: the views whose estimates are averaged (default all)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.s < 1:
         p.error(f"--s must be >= 1, got {args.s}")
+    if args.checkpoint:
+        torch.set_num_threads(1)
+        return run_head(args)
     bad = [v for v in args.sigmas_mm if not v >= 0]
     if bad:
         p.error(f"--sigmas-mm must be >= 0, got {bad}")

@@ -140,6 +140,27 @@ def test_localization_error_degrades_the_expert_reach(tmp_path, capsys):
         script.main(["--sigmas-mm", "-1"])
 
 
+def test_localization_error_of_a_policys_head(tmp_path, capsys):
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.language import InstructionTokenizer
+    from tdhd_rl.modules import make_policy, save_policy
+    from tdhd_rl.testing import tiny_policy_config
+
+    script = load_script("localization_error")
+    cfg = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], keypoints_per_view=4,
+                             localization_weight=1.0, localization_dim=9)
+    ckpt = save_policy(make_policy(cfg, tokenizer=InstructionTokenizer(instructions()), seed=0), tmp_path / "p.pt")
+    row = script.main(["--checkpoint", str(ckpt), "--cameras", "left_wrist", "--episodes", "1", "--s", "50",
+                       "--json", str(tmp_path / "h.json")])
+    # an untrained head's estimate (identity label statistics: about the origin) is far off: the expert misses
+    detail = row["episodes_detail"][0]
+    assert row["reached"] == 0 and detail["steps"] == 150 and len(detail["errors_mm"]) == 3
+    assert row["median_error_mm"] > 10 and row["cameras"] == ["left_wrist"]
+    assert "the estimate's xy error" in capsys.readouterr().out and (tmp_path / "h.json").is_file()
+    with pytest.raises(SystemExit, match="not among the policy's cameras"):
+        script.main(["--checkpoint", str(ckpt), "--cameras", "top"])
+
+
 def test_rollout_trace_follows_the_arm_relative_to_the_point(tmp_path, capsys):
     from tdhd_rl.envs.tasks import instructions
     from tdhd_rl.language import InstructionTokenizer
