@@ -66,6 +66,13 @@ def test_the_chunk_is_made_absolute_against_the_heads_estimate(cameras, tmp_path
     assert keys.OBJECT_ESTIMATE in p(obs.clone()).keys(True)
 
 
+def test_real_time_chunking_refuses_the_estimated_frame():
+    from tdhd_rl.transforms import RealTimeChunking
+
+    with pytest.raises(ValueError, match="estimated object frame.*cannot be guided"):
+        RealTimeChunking(policy().unnormalizer())
+
+
 def test_the_loss_target_is_relative_to_the_estimate(monkeypatch):
     # with the estimate token silenced, chunks (estimate + d) train alike for any estimate
     p = policy()

@@ -99,6 +99,11 @@ class RealTimeChunking(Transform):
         if isinstance(max_guidance_weight, bool) or not isinstance(max_guidance_weight, (int, float)) or not (
                 0 <= max_guidance_weight < float("inf")):
             raise ValueError(f"RealTimeChunking max_guidance_weight must be a finite number >= 0, got {max_guidance_weight!r}.")
+        frame = getattr(unnormalizer, "action_frame", None)
+        if frame is not None and frame.reference == "estimate":
+            raise ValueError("RealTimeChunking re-expresses the running chunk in the new chunk's frame before the policy runs; "
+                             "a policy in the estimated object frame (delta_reference='estimate') makes that frame's reference "
+                             "in the same call, so it cannot be guided this way.")
         super().__init__()
         self.unnormalizer = unnormalizer
         self.schedule = schedule
