@@ -6,7 +6,10 @@ closest approach to the needle midpoint: distance, its horizontal part (xy) and 
 above the midpoint (z), and its signed x and y: their mean over the episodes is the reach's
 bias. A reach that fails with a small z and a large xy came down beside the needle; one with a
 large z never descended. ``--expert`` drives the same seeds with the scripted expert instead
-(its bias is the floor: the arm's tracking error).
+(its bias is the floor: the arm's tracking error). A policy in the estimated object frame
+(``delta_reference="estimate"``) also reports, at each replan, how far its own estimate of the
+midpoint (the reference its chunk is relative to) is from the midpoint in xy: perception's share
+of the miss.
 
     python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --s 10
     python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --expert
@@ -35,12 +38,16 @@ def episode(policy, actor, seed: int, s: int, expert: bool = False) -> dict:
                    observation=policy.observation)
     driver = make_expert(env) if expert else None
     td = env.reset()
-    best, steps, reached = None, 0, False
+    best, steps, reached, estimate_errors = None, 0, False, []
     max_steps = TASKS["needle_reach"].max_steps
     while steps < max_steps and not reached:
         if driver is None:
             with torch.no_grad():
-                chunk = actor(td.clone())[keys.CHUNK][:s]
+                out = actor(td.clone())
+            chunk = out[keys.CHUNK][:s]
+            if keys.OBJECT_ESTIMATE in out.keys(True):
+                error = out[keys.OBJECT_ESTIMATE][:2].numpy() - needle_frame(env.scene)["midpoint"][:2]
+                estimate_errors.append(float(np.linalg.norm(error) * 1000))
         else:
             chunk = [None] * s
         for action in chunk:
@@ -56,7 +63,7 @@ def episode(policy, actor, seed: int, s: int, expert: bool = False) -> dict:
     env.close()
     return {"seed": seed, "reached": reached, "steps": steps, "closest_mm": float(np.linalg.norm(best) * 1000),
             "xy_mm": float(np.linalg.norm(best[:2]) * 1000), "z_mm": float(best[2] * 1000),
-            "x_mm": float(best[0] * 1000), "y_mm": float(best[1] * 1000)}
+            "x_mm": float(best[0] * 1000), "y_mm": float(best[1] * 1000), "estimate_xy_mm": estimate_errors}
 
 
 def main(argv=None) -> dict:
@@ -82,7 +89,8 @@ def main(argv=None) -> dict:
         rows.append(row)
         print(f"seed {row['seed']}: reached {row['reached']!s:5} in {row['steps']:3d} steps; closest "
               f"{row['closest_mm']:5.1f} mm (xy {row['xy_mm']:5.1f}: x {row['x_mm']:5.1f}, y {row['y_mm']:5.1f}; "
-              f"z {row['z_mm']:5.1f})", flush=True)
+              f"z {row['z_mm']:5.1f})" + (f"; its estimate's xy error at the replans {np.round(row['estimate_xy_mm'], 1).tolist()} mm"
+                                           if row["estimate_xy_mm"] else ""), flush=True)
     summary = {"checkpoint": args.checkpoint, "driver": "expert" if args.expert else "policy", "s": args.s, "episodes": rows,
                "mean_offset_xy_mm": [float(np.mean([r["x_mm"] for r in rows])), float(np.mean([r["y_mm"] for r in rows]))],
                "reach_rate": float(np.mean([r["reached"] for r in rows])),

@@ -97,6 +97,17 @@ def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
     expert = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "8", "--expert", "--threads", "1"])
     assert expert["driver"] == "expert" and expert["episodes"][0]["reached"] and expert["episodes"][0]["xy_mm"] < 1.5
     assert expert["mean_offset_xy_mm"] == [expert["episodes"][0]["x_mm"], expert["episodes"][0]["y_mm"]]
+    assert row["estimate_xy_mm"] == []  # an absolute-frame policy makes no estimate
+    # a policy in the estimated object frame: its estimate's error at each of its 150 / 25 replans
+    from tdhd_rl.testing import tiny_policy_config
+
+    cfg = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], keypoints_per_view=4, horizon=25,
+                             localization_weight=1.0, localization_dim=9, delta_reference="estimate",
+                             delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[0, 1, 2, 0, 1, 2])
+    ckpt = save_policy(make_policy(cfg, tokenizer=InstructionTokenizer(instructions()), seed=0), tmp_path / "e.pt")
+    row = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "25", "--threads", "1"])["episodes"][0]
+    assert len(row["estimate_xy_mm"]) == 6 and min(row["estimate_xy_mm"]) > 0
+    assert "its estimate's xy error at the replans" in capsys.readouterr().out
 
 
 def test_demo_localization_measures_a_localization_policy(tmp_path, capsys, tiny_policy_config):
