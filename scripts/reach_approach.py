@@ -9,7 +9,8 @@ large z never descended. ``--expert`` drives the same seeds with the scripted ex
 (its bias is the floor: the arm's tracking error). A policy in the estimated object frame
 (``delta_reference="estimate"``) also reports, at each replan, how far its own estimate of the
 midpoint (the reference its chunk is relative to) is from the midpoint in xy: perception's share
-of the miss.
+of the miss; ``--estimate-cameras`` makes that reference from other views' estimates than the
+ones it was trained with (a diagnostic: which views' estimates hold up on its own states).
 
     python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --s 10
     python scripts/reach_approach.py --checkpoint checkpoints/pi0_needle.pt --episodes 16 --expert
@@ -75,11 +76,20 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--expert", action="store_true", help="the scripted expert drives (the checkpoint sets the env's views)")
     p.add_argument("--json", default=None, help="also write the episodes here")
+    p.add_argument("--estimate-cameras", nargs="*", default=None,
+                   help="a policy in the estimated object frame: average these views' estimates instead (none given: all)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     torch.set_num_threads(args.threads)
     policy = load_policy(args.checkpoint).eval()
+    if args.estimate_cameras is not None:
+        if policy.config.delta_reference != "estimate":
+            p.error(f"--estimate-cameras: {args.checkpoint} predicts in the {policy.config.delta_reference!r} frame, not the estimated one")
+        unknown = [c for c in args.estimate_cameras if c not in policy.config.cameras]
+        if unknown:
+            p.error(f"--estimate-cameras {unknown}: not among the policy's cameras {list(policy.config.cameras)}")
+        policy.config.estimate_cameras = tuple(args.estimate_cameras)  # the encoder reads the same config
     if not 1 <= args.s <= policy.config.horizon:
         p.error(f"--s must be in [1, {policy.config.horizon}], got {args.s}")
     actor = gated_policy(policy, FixedHorizon(args.s, num_samples=1))
@@ -92,6 +102,7 @@ def main(argv=None) -> dict:
               f"z {row['z_mm']:5.1f})" + (f"; its estimate's xy error at the replans {np.round(row['estimate_xy_mm'], 1).tolist()} mm"
                                            if row["estimate_xy_mm"] else ""), flush=True)
     summary = {"checkpoint": args.checkpoint, "driver": "expert" if args.expert else "policy", "s": args.s, "episodes": rows,
+               "estimate_cameras": list(policy.config.estimate_cameras) if policy.config.delta_reference == "estimate" else None,
                "mean_offset_xy_mm": [float(np.mean([r["x_mm"] for r in rows])), float(np.mean([r["y_mm"] for r in rows]))],
                "reach_rate": float(np.mean([r["reached"] for r in rows])),
                "median_xy_mm": float(np.median([r["xy_mm"] for r in rows])),

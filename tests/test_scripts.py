@@ -103,11 +103,22 @@ def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
 
     cfg = tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], keypoints_per_view=4, horizon=25,
                              localization_weight=1.0, localization_dim=9, delta_reference="estimate",
-                             delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[0, 1, 2, 0, 1, 2])
+                             delta_action_dims=[0, 1, 2, 7, 8, 9], delta_state_dims=[0, 1, 2, 0, 1, 2],
+                             estimate_cameras=["left_wrist"])
     ckpt = save_policy(make_policy(cfg, tokenizer=InstructionTokenizer(instructions()), seed=0), tmp_path / "e.pt")
-    row = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "25", "--threads", "1"])["episodes"][0]
+    trained = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "25", "--threads", "1"])
+    row = trained["episodes"][0]
+    assert trained["estimate_cameras"] == ["left_wrist"]
     assert len(row["estimate_xy_mm"]) == 6 and min(row["estimate_xy_mm"]) > 0
     assert "its estimate's xy error at the replans" in capsys.readouterr().out
+    # the reference made from every view's estimate instead of the trained ones (none here: all)
+    other = script.main(["--checkpoint", str(ckpt), "--episodes", "1", "--s", "25", "--threads", "1", "--estimate-cameras"])
+    assert other["estimate_cameras"] == [] and len(other["episodes"][0]["estimate_xy_mm"]) == 6
+    assert other["episodes"][0]["estimate_xy_mm"][0] != row["estimate_xy_mm"][0]  # the same first view, another estimate
+    with pytest.raises(SystemExit):
+        script.main(["--checkpoint", str(ckpt), "--estimate-cameras", "top"])
+    with pytest.raises(SystemExit):  # an absolute-frame policy has no estimate to re-make
+        script.main(["--checkpoint", str(tmp_path / "p.pt"), "--estimate-cameras", "exterior"])
 
 
 def test_demo_localization_measures_a_localization_policy(tmp_path, capsys, tiny_policy_config):
