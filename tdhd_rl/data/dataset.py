@@ -157,8 +157,9 @@ class EpisodeDataset:
         return data[keys.CHUNK][..., 0, :]
 
     def delta_targets(self, action_frame, *, instructions: bool = False):
-        """Every valid chunk step relative to its sample's state or tracked object state (or, for
-        the estimated object frame, its object labels) (``action_frame.to_delta``), for the statistics of a delta-action policy: ``[N_valid, A]``.
+        """Every valid chunk step relative to its sample's state, tracked object state or (the
+        estimated object frame) object labels (``action_frame.to_delta``), for the statistics of
+        a delta-action policy: ``[N_valid, A]``.
         With ``instructions=True`` also the instruction of each (the sample's index in
         :attr:`instructions`, ``[N_valid]``), for per-stage statistics."""
         data = self.buffer[:]

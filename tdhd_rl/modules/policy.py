@@ -232,7 +232,8 @@ class FlowMatchingLoss(nn.Module):
     episode's last action as expert input and are left out of the loss. With delta actions
     (``config.delta_action_dims``) the target is taken relative to the frame's reference: the
     measured state, the tracked object, or (``delta_reference="estimate"``) the encoder's object
-    estimate for this sample. ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) = config.time_beta`` (openpi: (1.5, 1)).
+    estimate for this sample. ``tau ~ Beta(a, b) * 0.999 + 0.001`` with ``(a, b) =
+    config.time_beta`` (openpi: (1.5, 1)).
 
     Reads the observation keys, ``("vla_action", "chunk")`` (unnormalized target actions
     ``[B, H, A]``) and optionally ``"action_is_pad"`` ``[B, H]``; returns ``TensorDict(loss=...)``.
