@@ -44,11 +44,7 @@ from tdhd_rl.transforms import FixedHorizon, gated_policy
 
 def head_estimates(policy, frames) -> np.ndarray:
     """Each view's estimate ``[N, V, 2]`` (xy of the first tracked point, metres) of ``frames``."""
-    head = policy.encoder.localization_head
-    with torch.no_grad():
-        enc = policy.encoder(frames.select(*policy.encoder.in_keys, strict=False).copy(), keypoints=True)
-        est = head.normalizer.unnormalize(head(enc.get(keys.KEYPOINTS), enc.get(keys.NORM_STATE)))
-    return est[..., :2].numpy()
+    return policy.encoder.localize(frames)[..., :2].numpy()
 
 
 def main(argv=None) -> dict:

@@ -34,6 +34,7 @@ from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.envs import make_env
 from tdhd_rl.envs.experts import suite_expert_action
+from tdhd_rl.envs.tasks.needle import needle_frame
 from tdhd_rl.metrics import wilson_interval
 
 #: median of the radius of a 2-D isotropic normal, in units of its per-axis sigma
@@ -65,7 +66,6 @@ def episode(seed: int, sigma: float, s: int, persistent: bool) -> dict:
 def head_episode(seed: int, policy, cameras: list[str], s: int) -> dict:
     """One ``needle_reach`` episode of the expert believing ``policy``'s localization head, whose
     estimate of the midpoint (the mean over ``cameras``) is read off the views every ``s`` steps."""
-    head = policy.encoder.localization_head
     views = [policy.config.cameras.index(c) for c in cameras] or list(range(len(policy.config.cameras)))
     env = make_env("needle_reach", seed=seed, privileged=True, image_size=tuple(policy.config.image_size),
                    observation=policy.observation)
@@ -73,11 +73,8 @@ def head_episode(seed: int, policy, cameras: list[str], s: int) -> dict:
     offset, errors, steps = np.zeros(2), [], 0
     while not td[keys.DONE]:
         if steps % s == 0:  # this observation was rendered: locate the needle in it
-            with torch.no_grad():
-                enc = policy.encoder(td.unsqueeze(0).select(*policy.encoder.in_keys, strict=False), keypoints=True)
-                estimate = head.normalizer.unnormalize(head(enc.get(keys.KEYPOINTS), enc.get(keys.NORM_STATE))[:, views].mean(1))
-            midpoint = env.scene.needle_point(0.0)[0]
-            offset = estimate[0, :2].numpy() - np.asarray(midpoint)[:2]
+            estimate = policy.encoder.localize(td.unsqueeze(0))[0, views].mean(0)
+            offset = estimate[:2].numpy() - needle_frame(env.scene)["midpoint"][:2]
             errors.append(float(np.linalg.norm(offset)) * 1000.0)
         priv = {k: v.numpy().copy() for k, v in td.get(keys.PRIVILEGED).items()}
         priv["left_grasp_point"][:2] += offset
@@ -166,13 +163,12 @@ def main(argv=None) -> dict:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.s < 1:
         p.error(f"--s must be >= 1, got {args.s}")
+    torch.set_num_threads(1)
     if args.checkpoint:
-        torch.set_num_threads(1)
         return run_head(args)
     bad = [v for v in args.sigmas_mm if not v >= 0]
     if bad:
         p.error(f"--sigmas-mm must be >= 0, got {bad}")
-    torch.set_num_threads(1)
     from tqdm import tqdm
 
     results: dict[str, list[dict]] = {}

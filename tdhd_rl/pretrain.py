@@ -10,8 +10,8 @@ Two resumable stages (docs/policy.md, "Localization pretraining"):
    (:func:`~tdhd_rl.modules.localization.localization_loss`), AdamW, cosine schedule; the
    held-out shards' median error [mm] of each view's estimate of the suite's first tracked point
    is logged every ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``:
-   the reach's frames, the object not yet held, are where the views alone must locate it). ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`)
-   starts a policy: ``python -m tdhd_rl.train policy=<the same group> init_stem=<out_dir>/stem.pt``.
+   the reach's frames, the object not yet held, are where the views alone must locate it).
+   ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`) starts a policy: ``python -m tdhd_rl.train policy=<the same group> init_stem=<out_dir>/stem.pt``.
 
 The head reads each view's keypoints and the proprioception normalized with the frames' own
 statistics; the policy normalizes it with its demonstrations' (the same experts' states), and

@@ -139,6 +139,18 @@ def test_inference_never_calls_the_head():
     assert keys.KEYPOINTS not in out.keys(True)
 
 
+def test_localize_gives_each_views_estimate_in_metres():
+    p = policy().eval()
+    obs = batch(n=3, labels=False).exclude(keys.CHUNK)
+    enc = p.encoder(obs.clone(), keypoints=True)
+    head = p.encoder.localization_head
+    expected = head.normalizer.unnormalize(head(enc[keys.KEYPOINTS], enc[keys.NORM_STATE]))
+    torch.testing.assert_close(p.encoder.localize(obs), expected)
+    assert keys.KV_CACHE not in obs.keys(True)  # the observations are left as they were
+    with pytest.raises(ValueError, match="needs the localization head"):
+        make_policy(TINY, tokenizer=TOKENIZER, seed=0).encoder.localize(obs)
+
+
 def test_checkpoint_keeps_the_head_and_its_label_statistics(tmp_path):
     stats = {"mean": torch.arange(D, dtype=torch.float32), "std": torch.ones(D) * 0.01,
              "q01": torch.zeros(D), "q99": torch.ones(D), "min": torch.zeros(D), "max": torch.ones(D)}

@@ -286,6 +286,16 @@ class PrefixEncoder(TensorDictModuleBase):
         views = list(self.config.estimate_views)
         return self.localization_head(points, norm_state)[:, views].mean(1).detach()
 
+    @torch.no_grad()
+    def localize(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Each view's estimate of the object labels ``[N, V, D]`` (metres, the tracked layout) for
+        the observations in ``tensordict`` (batched ``[N]``): the localization head on this encoder's
+        keypoints, what the diagnostics read (the policy itself reads :meth:`object_estimate`)."""
+        if self.localization_head is None:
+            raise ValueError("PrefixEncoder.localize needs the localization head (localization_weight > 0).")
+        enc = self(tensordict.select(*self.in_keys, strict=False).copy(), keypoints=True)
+        return self.localization_head.normalizer.unnormalize(self.localization_head(enc.get(keys.KEYPOINTS), enc.get(keys.NORM_STATE)))
+
     def forward(self, tensordict: TensorDictBase, *, keypoints: bool = False) -> TensorDictBase:
         """Write the prefix KV cache, its mask and the normalized state; with ``keypoints=True``
         also each view's spatial-softmax keypoints at ``("policy", "keypoints")`` (what the
