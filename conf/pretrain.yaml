@@ -17,9 +17,13 @@ episodes_per_shard: 50       # episodes per shard file (a shard is the unit a re
 render_probability: 0.15     # each observation of an episode is rendered and kept with this probability
 train_fraction: 0.9          # the first 90% of each task's shards train, the rest are held out
 seed: 50000                  # episode e of shard i of task j uses seed + 1000000 j + episodes_per_shard i + e
+takeover:                    # frames of a learned policy's own states (tdhd_rl.data.frames; docs/policy.md)
+  checkpoint: null           # a policy.pt: it drives each episode's first k steps (k uniform in [0, max_step]), the expert the rest
+  max_step: 60               # an integer, or per task: {needle_reach: 70, needle_pick: 15, needle_regrasp: 40}
+  execute: 10                # actions executed per predicted chunk while the policy drives
 workers: 2                   # rendering processes (spawned)
 out_dir: runs/pretrain_${suite}
-steps: 3000
+steps: 3000                  # 0: render the frames only (e.g. for train's localization_frames)
 batch_size: 128
 lr: 1.0e-3
 weight_decay: 1.0e-4

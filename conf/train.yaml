@@ -30,6 +30,8 @@ stride: 1                  # keep every stride-th frame of each episode
 storage: memory            # or a folder for a disk-backed memmap storage
 init_from: null            # a policy.pt to fine-tune (its weights, statistics, vocabulary; same policy group)
 init_stem: null            # a stem.pt of python -m tdhd_rl.pretrain: the conv stem and localization head start from it
+localization_frames: null  # labelled frames (python -m tdhd_rl.pretrain ... steps=0: a folder or a list) added to the localization loss
+localization_frames_batch: 32  # frames per step from them
 resume: true               # continue the run in out_dir if it has a checkpoint
 threads: 2
 device: cpu                # or cuda (cuda:0): policy, loss and batches on the GPU; sampling the data stays on the CPU

@@ -24,7 +24,6 @@ from tdhd_rl.observation import check_env_serves, union_mode
 
 log = logging.getLogger(__name__)
 _ENVS: dict = {}  #: per worker process: (task, image size, observation, tracker) -> env
-_POLICIES: dict = {}  #: per worker process: takeover checkpoint -> chunk callable
 
 
 def episode_path(out_dir: Path, task: str, index: int) -> Path:
@@ -39,6 +38,7 @@ def collect_one(job: tuple) -> dict:
     """Record episode ``index`` of ``task``: expert attempts until one succeeds (worker side)."""
     from tdhd_rl.data import episode_from_rollout, write_episode
     from tdhd_rl.envs import PerturbedExpert, PolicyTakeover, make_env, make_expert
+    from tdhd_rl.transforms import checkpoint_chunk_policy
 
     cfg, task_index, task, index = job
     torch.set_num_threads(1)
@@ -51,7 +51,7 @@ def collect_one(job: tuple) -> dict:
                                       observation=observation, tracker=tracker)
     expert = make_expert(env)
     takeover = cfg["takeover"]
-    chunk_policy = _takeover_policy(takeover) if takeover["checkpoint"] else None
+    chunk_policy = checkpoint_chunk_policy(str(takeover["checkpoint"]), int(takeover["execute"])) if takeover["checkpoint"] else None
     if chunk_policy is not None:
         check_env_serves(env, chunk_policy.module[0].config, checkpoint=takeover["checkpoint"], observation=observation)
     for attempt in range(int(cfg["max_attempts"])):
@@ -98,20 +98,6 @@ def _env_observation(cfg) -> str:
     return union_mode(recorded, *([takeover] if takeover else []))
 
 
-def _takeover_policy(takeover: dict):
-    """The learned policy of ``takeover.checkpoint`` as a chunk policy (one per worker): one
-    sample per chunk, its first ``execute`` steps (a fixed horizon), unnormalized to absolute
-    TCP targets in the env's units (:func:`~tdhd_rl.transforms.gated_policy`)."""
-    from tdhd_rl.modules import load_policy
-    from tdhd_rl.transforms import FixedHorizon, gated_policy
-
-    key = (str(takeover["checkpoint"]), int(takeover["execute"]))
-    if key not in _POLICIES:
-        policy = load_policy(key[0]).eval()
-        _POLICIES[key] = gated_policy(policy, FixedHorizon(key[1], num_samples=1))
-    return _POLICIES[key]
-
-
 def plan(cfg) -> list[tuple]:
     """The jobs still to do (episodes whose file is missing or unreadable)."""
     from tdhd_rl.data import is_complete
@@ -152,7 +138,6 @@ def validate(cfg) -> dict:
     """The config checked (types and ranges: :class:`~tdhd_rl.config_schema.CollectConfig`; the
     suite's tasks and the takeover settings here), as a plain dict."""
     from tdhd_rl.envs.tasks import resolve_tasks
-    from tdhd_rl.modules import checkpoint_config
 
     cfg = checked(CollectConfig, cfg)
     try:
@@ -167,21 +152,31 @@ def validate(cfg) -> dict:
         raise ValueError(f"collect.tracker: {err}") from None
     perturb, takeover = cfg["perturb"], cfg["takeover"]
     if takeover["checkpoint"] is not None:
-        if not Path(takeover["checkpoint"]).is_file():
-            raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
         if perturb["rate"] > 0 or perturb["start_steps"] > 0:
             raise ValueError("takeover.checkpoint and perturb.* both set: choose one way of leaving the expert's path.")
-        # the env the workers build serves the groups the checkpoint reads (_env_observation)
-        takeover["observation"] = checkpoint_config(takeover["checkpoint"]).observation
-        limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in cfg["tasks"]}
-        takeover["max_step"] = limits  # per task from here on
-        for task in cfg["tasks"]:
-            if task not in limits:
-                raise ValueError(f"takeover.max_step has no entry for task {task!r} (it has {sorted(limits)}).")
-            limit = limits[task]
-            if isinstance(limit, bool) or not isinstance(limit, int) or limit < 0:
-                raise ValueError(f"takeover.max_step for {task} must be a non-negative integer, got {limit!r}.")
+        resolve_takeover(takeover, cfg["tasks"])
     return cfg
+
+
+def resolve_takeover(takeover: dict, tasks) -> dict:
+    """A ``takeover`` block (:class:`~tdhd_rl.config_schema.TakeoverConfig`, collect's and
+    pretrain's) checked in place: its checkpoint exists, ``max_step`` becomes one non-negative
+    integer per task, and ``observation`` is what the checkpoint reads (the env the workers
+    build must serve it)."""
+    from tdhd_rl.modules import checkpoint_config
+
+    if not Path(takeover["checkpoint"]).is_file():
+        raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
+    takeover["observation"] = checkpoint_config(takeover["checkpoint"]).observation
+    limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in tasks}
+    takeover["max_step"] = limits  # per task from here on
+    for task in tasks:
+        if task not in limits:
+            raise ValueError(f"takeover.max_step has no entry for task {task!r} (it has {sorted(limits)}).")
+        limit = limits[task]
+        if isinstance(limit, bool) or not isinstance(limit, int) or limit < 0:
+            raise ValueError(f"takeover.max_step for {task} must be a non-negative integer, got {limit!r}.")
+    return takeover
 
 
 def run(cfg) -> dict:

@@ -299,12 +299,16 @@ class TrainConfig:
     init_from: Optional[str] = None
     #: a stem.pt of python -m tdhd_rl.pretrain: the conv stem and the localization head start from it
     init_stem: Optional[str] = None
+    #: labelled frames (python -m tdhd_rl.pretrain's shards: a frames folder, or a list) whose
+    #: train shards add a batch to the localization loss at every step (docs/policy.md)
+    localization_frames: Any = None
+    localization_frames_batch: int = 32
     resume: bool = True
     threads: int = 2
     device: str = "cpu"  #: where the policy, the loss and each batch live (sampling stays on the CPU)
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride", "threads"):
+        for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "stride", "threads", "localization_frames_batch"):
             _at_least(name, getattr(self, name), 1)
         _at_least("warmup_steps", self.warmup_steps, 0)
         _check_augment(self.augment_shift, self.augment_cameras)
@@ -339,9 +343,11 @@ class PretrainConfig:
     render_probability: float = 0.15
     train_fraction: float = 0.9
     seed: int = 50000
+    #: frames along a learned policy's rollouts: it drives each episode's first k steps (tdhd_rl.data.frames)
+    takeover: TakeoverConfig = field(default_factory=TakeoverConfig)
     workers: int = 2
     out_dir: str = "runs/pretrain_${suite}"
-    steps: int = 3000
+    steps: int = 3000  #: 0: render the frames only
     batch_size: int = 128
     lr: float = 1.0e-3
     weight_decay: float = 1.0e-4
@@ -356,9 +362,10 @@ class PretrainConfig:
     threads: int = 2
 
     def __post_init__(self):
-        for name in ("episodes_per_task", "episodes_per_shard", "workers", "steps", "batch_size", "eval_every", "log_every", "threads"):
+        for name in ("episodes_per_task", "episodes_per_shard", "workers", "batch_size", "eval_every", "log_every", "threads"):
             _at_least(name, getattr(self, name), 1)
         _at_least("warmup_steps", self.warmup_steps, 0)
+        _at_least("steps", self.steps, 0)
         if self.episodes_per_task % self.episodes_per_shard:
             raise ValueError(f"episodes_per_task={self.episodes_per_task} must be a multiple of episodes_per_shard="
                              f"{self.episodes_per_shard} (the shards are whole).")

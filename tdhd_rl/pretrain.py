@@ -4,7 +4,9 @@ Two resumable stages (docs/policy.md, "Localization pretraining"):
 
 1. **Frames** (:mod:`tdhd_rl.data.frames`): scripted-expert episodes of each task of the suite,
    each a new object placement, rendered at random steps only, written in shards under
-   ``frames_dir``; shards on disk are kept.
+   ``frames_dir``; shards on disk are kept. With ``takeover.checkpoint`` a learned policy drives
+   each episode's first steps (frames of its own states); ``steps=0`` stops here (frames for
+   ``train``'s ``localization_frames``).
 2. **Stem**: the policy group's conv stem (its spatial-softmax keypoints) and localization head
    trained on those frames alone with the localization loss the policy trains with
    (:func:`~tdhd_rl.modules.localization.localization_loss`), AdamW, cosine schedule; the
@@ -47,7 +49,8 @@ CHECKPOINT = "pretrain_checkpoint.pt"
 STEM = "stem.pt"
 MANIFEST = "frames.json"
 #: the frame settings a re-run must share with the shards on disk (they set seeds and splits)
-_FRAME_KEYS = ("suite", "episodes_per_task", "episodes_per_shard", "render_probability", "train_fraction", "seed", "image_size")
+_FRAME_KEYS = ("suite", "episodes_per_task", "episodes_per_shard", "render_probability", "train_fraction", "seed", "image_size",
+               "takeover")
 
 
 def validate(cfg) -> dict:
@@ -63,6 +66,17 @@ def validate(cfg) -> dict:
                          f"localization_weight={policy.get('localization_weight')!r}: use one with a head (policy=pi0_localize).")
     cfg["policy"] = policy
     cfg["image_size"] = [int(v) for v in policy.get("image_size", (64, 64))]
+    if cfg["takeover"]["checkpoint"] is not None:
+        from tdhd_rl.collect import resolve_takeover
+        from tdhd_rl.modules import checkpoint_config
+
+        resolve_takeover(cfg["takeover"], cfg["tasks"])
+        theirs = [int(v) for v in checkpoint_config(cfg["takeover"]["checkpoint"]).image_size]
+        if "image" in cfg["takeover"]["observation"] and theirs != cfg["image_size"]:
+            raise ValueError(f"takeover.checkpoint {cfg['takeover']['checkpoint']} reads {theirs} views; the frames are rendered at "
+                             f"policy.image_size={cfg['image_size']}: pretrain with the policy group it was trained with.")
+    else:
+        cfg["takeover"] = None  # expert-only frames (their manifest: the other fields mean nothing)
     cfg["shards_per_task"] = shards = cfg["episodes_per_task"] // cfg["episodes_per_shard"]
     if round(cfg["train_fraction"] * shards) in (0, shards):
         raise ValueError(f"episodes_per_task={cfg['episodes_per_task']} makes {shards} shard(s) per task, of which "
@@ -266,12 +280,19 @@ class Pretrainer:
 
 
 def run(cfg) -> dict:
+    """Render the missing frames, then pretrain to ``steps`` (``steps=0``: render only)."""
+    settings = validate(cfg)
+    if settings["steps"] == 0:
+        return {"step": 0, "shards_rendered": render(settings)}
     return Pretrainer(cfg).run()
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="pretrain")
 def main(cfg: DictConfig) -> None:
     result = run(cfg)
+    if "shards_rendered" in result:
+        print(f"steps=0: {result['shards_rendered']} frame shard(s) rendered into {cfg.frames_dir}, nothing trained")
+        return
     print(f"pretrained to step {result['step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in result.items() if k != "step"))
 
 

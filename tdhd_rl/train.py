@@ -19,6 +19,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
@@ -26,8 +27,9 @@ from tdhd_rl import keys
 from tdhd_rl._io import atomic_path, on_cpu
 from tdhd_rl.config_schema import TrainConfig, checked
 from tdhd_rl.data.dataset import EpisodeDataset, episode_files
+from tdhd_rl.data.frames import POLICY_DRIVING, frame_shards, load_frames
 from tdhd_rl.language import InstructionTokenizer
-from tdhd_rl.modules.localization import load_stem, localization_errors
+from tdhd_rl.modules.localization import load_stem, localization_errors, localization_loss
 from tdhd_rl.modules.policy import PADDING_MODES, make_loss
 from tdhd_rl.modules import ActionFrame, PolicyConfig, compute_stats, make_policy, save_policy
 from tdhd_rl.observation import check_observation_mode
@@ -147,6 +149,7 @@ class Trainer:
                 pretrained = load_stem(self.policy.encoder, cfg["init_stem"])
                 log.info("init_stem=%s: the conv stem and localization head of pretraining step %s (held-out %s)",
                          cfg["init_stem"], pretrained.get("step"), pretrained.get("metrics"))
+        self.frames, self.val_frames = self._localization_frames(config)
         self.policy.to(self.device)
         self.ema = copy.deepcopy(self.policy).requires_grad_(False)
         self.optim = torch.optim.AdamW(self.policy.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
@@ -225,6 +228,45 @@ class Trainer:
             raise ValueError(f"policy.localization_dim={given} but the labels in {self.cfg['data_dir']} have {label_dim} dims: "
                              f"leave policy.localization_dim null (it is taken from the dataset).")
         policy_cfg["localization_dim"] = label_dim
+
+    def _localization_frames(self, config: PolicyConfig):
+        """``localization_frames``' train and val frames (python -m tdhd_rl.pretrain's shards), or
+        ``(None, None)``: labelled views beside the demonstrations, read by the localization loss
+        alone (e.g. of the policy's own states: pretrain's ``takeover.checkpoint``)."""
+        dirs = self.cfg.get("localization_frames")
+        if not dirs:
+            return None, None
+        if not config.localization:
+            raise ValueError(f"localization_frames={dirs} trains the localization head, which policy.localization_weight="
+                             f"{config.localization_weight} leaves out: use a policy group with a head (pi0_localize...).")
+        train, layout = load_frames(frame_shards(dirs, "train"), cameras=config.cameras)
+        if layout != self._layout():
+            raise ValueError(f"localization_frames={dirs}: their tracked layout {layout} is not suite={self.cfg['suite']}'s {self._layout()}.")
+        val_paths = frame_shards(dirs, "val")
+        val = load_frames(val_paths, cameras=config.cameras)[0] if val_paths else None
+        log.info("localization_frames: %d train frames (%d of the policy's states), %d held out", train.shape[0],
+                 int(train.get(POLICY_DRIVING).sum()), 0 if val is None else val.shape[0])
+        return train, val
+
+    def _augment(self, batch: TensorDictBase) -> TensorDictBase:
+        """The random shift of ``augment_cameras`` on the batch's views (in place)."""
+        cfg = self.cfg
+        shifted = cfg.get("augment_cameras")
+        for cam in keys.CAMERAS if shifted is None else shifted:
+            if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
+                batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
+        return batch
+
+    def _frames_loss(self) -> torch.Tensor:
+        """The localization loss on a batch of ``localization_frames`` (views and proprioception
+        through the stem and head alone: :meth:`~tdhd_rl.modules.prefix_encoder.PrefixEncoder.locate`)."""
+        idx = torch.randint(0, self.frames.shape[0], (self.cfg["localization_frames_batch"],), generator=self.data_gen)
+        batch = self._augment(self.frames[idx].exclude(POLICY_DRIVING)).to(self.device)
+        noise = self.cfg.get("augment_state_noise", 0.0)
+        if noise:
+            batch.set(keys.STATE, self.policy.encoder.state_normalizer.jitter(batch.get(keys.STATE), noise, self.data_gen))
+        head = self.policy.encoder.localization_head
+        return localization_loss(head, self.policy.encoder.locate(batch), batch.get(keys.OBJECT_LABELS))
 
     # -- checkpoints --------------------------------------------------------------------------
     def _state(self) -> dict:
@@ -305,6 +347,24 @@ class Trainer:
             err = torch.cat(errors).cpu() * 1000.0  # [N, V] mm
             for v, cam in enumerate(self.policy.config.cameras):
                 metrics[f"val_localization_mm/{cam}"] = float(err[:, v].median())
+        if self.val_frames is not None:
+            metrics.update(self._frames_validation(layout))
+        return metrics
+
+    @torch.no_grad()
+    def _frames_validation(self, layout) -> dict:
+        """``val_frames_localization_mm/<camera>``: the EMA head's median error [mm] on the held-out
+        ``localization_frames`` (and ``.../policy_states/<camera>`` on those of the policy's states)."""
+        head, errors = self.ema.encoder.localization_head, []
+        for start in range(0, self.val_frames.shape[0], 256):
+            batch = self.val_frames[start:start + 256].exclude(POLICY_DRIVING).to(self.device)
+            errors.append(localization_errors(head, self.ema.encoder.locate(batch), batch.get(keys.OBJECT_LABELS), layout)[layout[0][0]])
+        err, driving = torch.cat(errors).cpu() * 1000.0, self.val_frames.get(POLICY_DRIVING)
+        metrics = {}
+        for v, cam in enumerate(self.policy.config.cameras):
+            metrics[f"val_frames_localization_mm/{cam}"] = float(err[:, v].median())
+            if driving.any():
+                metrics[f"val_frames_localization_mm/policy_states/{cam}"] = float(err[driving, v].median())
         return metrics
 
     def _layout(self) -> tuple:
@@ -325,13 +385,12 @@ class Trainer:
         while self.step < stop:
             for group in self.optim.param_groups:
                 group["lr"] = self._lr()
-            batch = self.train_set.sample(cfg["batch_size"], generator=self.data_gen, balance=cfg.get("balance", "none"))
-            shifted = cfg.get("augment_cameras")
-            for cam in keys.CAMERAS if shifted is None else shifted:
-                if cfg.get("augment_shift", 0) and keys.camera_key(cam) in batch.keys(True):
-                    batch.set(keys.camera_key(cam), random_shift(batch.get(keys.camera_key(cam)), cfg["augment_shift"], self.data_gen))
+            batch = self._augment(self.train_set.sample(cfg["batch_size"], generator=self.data_gen, balance=cfg.get("balance", "none")))
             out = self.loss(batch.to(self.device, non_blocking=True))
             loss = out["loss"]
+            if self.frames is not None:
+                frames_loss = self._frames_loss()
+                loss = loss + self.policy.config.localization_weight * frames_loss
             self.optim.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), 1.0)
@@ -343,6 +402,8 @@ class Trainer:
             for term in ("loss_flow", "loss_localization"):  # the two terms of a localization run
                 if term in out.keys():
                     last[term] = out[term].item()
+            if self.frames is not None:
+                last["loss_localization_frames"] = frames_loss.item()
             if self.step % cfg["log_every"] == 0 or self.step == cfg["steps"]:
                 for k, v in last.items():
                     self.logger.log_scalar(k, v, step=self.step)

@@ -286,15 +286,27 @@ class PrefixEncoder(TensorDictModuleBase):
         views = list(self.config.estimate_views)
         return self.localization_head(points, norm_state)[:, views].mean(1).detach()
 
+    def locate(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Each view's estimate ``[N, V, D]`` of the object labels (normalized, with gradients) from
+        the views and the proprioception of ``tensordict`` (batched ``[N]``) alone: the conv stem's
+        keypoints and the localization head, no instruction and no transformer. What the
+        localization loss reads on labelled frames (``train``'s ``localization_frames``)."""
+        if self.localization_head is None:
+            raise ValueError("PrefixEncoder.locate needs the localization head (localization_weight > 0).")
+        if not (self.config.keypoints_per_view and isinstance(self.stem, ConvStem)):
+            raise ValueError("PrefixEncoder.locate needs keypoints_per_view > 0 and the conv stem.")
+        state = tensordict.get(keys.STATE).reshape(-1, self.config.state_dim).float()
+        _, points = self._images(tensordict, state.shape[0])
+        return self.localization_head(points, self.state_normalizer.normalize(state))
+
     @torch.no_grad()
     def localize(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Each view's estimate of the object labels ``[N, V, D]`` (metres, the tracked layout) for
-        the observations in ``tensordict`` (batched ``[N]``): the localization head on this encoder's
-        keypoints, what the diagnostics read (the policy itself reads :meth:`object_estimate`)."""
+        the observations in ``tensordict`` (batched ``[N]``): :meth:`locate` in the labels' units,
+        what the diagnostics read (the policy itself reads :meth:`object_estimate`)."""
         if self.localization_head is None:
             raise ValueError("PrefixEncoder.localize needs the localization head (localization_weight > 0).")
-        enc = self(tensordict.select(*self.in_keys, strict=False).copy(), keypoints=True)
-        return self.localization_head.normalizer.unnormalize(self.localization_head(enc.get(keys.KEYPOINTS), enc.get(keys.NORM_STATE)))
+        return self.localization_head.normalizer.unnormalize(self.locate(tensordict))
 
     def forward(self, tensordict: TensorDictBase, *, keypoints: bool = False) -> TensorDictBase:
         """Write the prefix KV cache, its mask and the normalized state; with ``keypoints=True``

@@ -6,7 +6,7 @@
 from tdhd_rl.transforms.agreement import AgreementGate, sample_spread
 from tdhd_rl.transforms.chunk_executor import LATENCIES, ChunkExecutor
 from tdhd_rl.transforms.denoising_spread import DenoisingSpreadGate, denoising_spread
-from tdhd_rl.transforms.execution_stack import batched_execution_env, configure_policy, execution_stack, gated_policy
+from tdhd_rl.transforms.execution_stack import batched_execution_env, checkpoint_chunk_policy, configure_policy, execution_stack, gated_policy
 from tdhd_rl.transforms.fixed_horizon import FixedHorizon
 from tdhd_rl.transforms.horizon_rule import (
     calibrate_thresholds,
@@ -40,6 +40,7 @@ __all__ = [
     "calibrate_thresholds",
     "configure_policy",
     "denoising_spread",
+    "checkpoint_chunk_policy",
     "execution_stack",
     "gated_policy",
     "rtc_prefix_weights",

@@ -29,7 +29,7 @@ from tdhd_rl.transforms.chunk_executor import ChunkExecutor
 from tdhd_rl.transforms.rtc import RealTimeChunking
 from tdhd_rl.transforms.strategy import HorizonStrategy
 
-__all__ = ["batched_execution_env", "configure_policy", "execution_stack", "gated_policy"]
+__all__ = ["batched_execution_env", "checkpoint_chunk_policy", "configure_policy", "execution_stack", "gated_policy"]
 
 
 def _check(strategy) -> None:
@@ -207,3 +207,15 @@ def gated_policy(policy, strategy: HorizonStrategy) -> TensorDictSequential:
     configure_policy(policy, strategy)
     before, after = _unnormalizers(policy, strategy)
     return TensorDictSequential(policy, *before, strategy, *after)
+
+
+@functools.lru_cache(maxsize=4)
+def checkpoint_chunk_policy(checkpoint: str, execute: int) -> TensorDictSequential:
+    """The policy saved at ``checkpoint`` as a chunk policy at a fixed horizon: one sample per
+    chunk, its first ``execute`` steps, unnormalized to absolute TCP targets in the env's units
+    (:func:`gated_policy`); what :class:`~tdhd_rl.envs.PolicyTakeover` drives with (collect's and
+    pretrain's ``takeover.checkpoint``). One instance per process and ``(checkpoint, execute)``."""
+    from tdhd_rl.modules import load_policy
+    from tdhd_rl.transforms.fixed_horizon import FixedHorizon
+
+    return gated_policy(load_policy(str(checkpoint)).eval(), FixedHorizon(int(execute), num_samples=1))
