@@ -12,6 +12,8 @@
 #                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
 # make train-needle-octo / train-needle-rdt / train-tissue-octo / train-tissue-rdt : the diffusion baselines on the state recipes'
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
+# make train-needle-image : the needle image policy in the estimated object frame, from nothing (runs/image/needle_est;
+#                   not shipped: its reach at s = 25 is below the target, docs/results.md)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -38,7 +40,7 @@ TISSUE_STATE_EPISODES ?= 400
 NEEDLE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
 TISSUE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
 
-.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt train-needle-image reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -137,6 +139,22 @@ train-tissue-octo train-tissue-rdt: train-tissue-%: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=runs/tissue_$*/policy.pt data_dir=data/tissue_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_$*.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp runs/tissue_$*/policy.pt checkpoints/tissue_$*.pt
+
+# the image policy in the estimated object frame (docs/results.md, "In the estimated object frame"):
+# 600 labelled whole-suite episodes with the three views (data seed 20000), the width-128 stem
+# pretrained on 12,849 labelled expert frames (python -m tdhd_rl.pretrain), pi0_localize_estimate
+# (the reference from the left wrist's estimate) with the state recipe's action settings, 10000 steps
+# of batch 64 on two threads, TDHD calibrated on its test split; each stage resumes where it stopped
+NEEDLE_IMAGE_RUN ?= runs/image/needle_est
+train-needle-image: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' out_dir=data/needle_img_suite episodes_per_task=600 seed=20000
+	$(BIN)/python -m tdhd_rl.pretrain policy.width=128 policy.depth=3 out_dir=runs/image/pretrain_needle_w128
+	$(BIN)/python -m tdhd_rl.train policy=pi0_localize_estimate 'policy.estimate_cameras=[left_wrist]' policy.width=128 \
+		policy.depth=3 policy.horizon=25 policy.prediction=sample policy.expert_width=96 'tasks=[needle]' data_dir=data/needle_img_suite \
+		init_stem=runs/image/pretrain_needle_w128/stem.pt out_dir=$(NEEDLE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
+		'augment_cameras=[exterior]' threads=2
+	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(NEEDLE_IMAGE_RUN)/policy.pt data_dir=data/needle_img_suite 'tasks=[needle]' \
+		out=$(NEEDLE_IMAGE_RUN)/tdhd_needle_image.yaml
 
 reproduce: reproduce-needle reproduce-tissue
 
