@@ -97,3 +97,31 @@ def test_state_strategy_is_calibrated_with_top_level_thresholds(suite):
     assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
     assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
     assert "split=test" in strategy_path.read_text()  # the held-out demonstrations, not the evaluation seeds
+
+
+# -- the diffusion baselines (make train-<suite>-<family>; docs/results.md, "The paper's diffusion baselines")
+BASELINES = [("needle", "rdt")]
+
+
+@pytest.mark.parametrize("suite,family", BASELINES)
+def test_baseline_checkpoint_is_its_family_on_the_state_recipe(suite, family):
+    from tdhd_rl.envs.tasks import SUITES as REGISTRY, instructions
+    from tdhd_rl.modules import load_policy
+    from tdhd_rl.transforms import TDHDTransform
+
+    checkpoint = ROOT / "checkpoints" / f"{suite}_{family}.pt"
+    assert checkpoint.stat().st_size <= 10 * 2 ** 20
+    policy = load_policy(checkpoint)
+    cfg = policy.config
+    assert cfg.family == family and cfg.observation == "state" and cfg.horizon == 25
+    assert cfg.delta_reference == "object" and cfg.tracked_dim == REGISTRY[suite].tracked_dim
+    for text in instructions([suite]):
+        policy.tokenizer.encode(text, strict=True)
+    strategy_path = ROOT / "conf" / "strategy" / f"tdhd_{suite}_{family}.yaml"
+    strategy = instantiate(yaml.safe_load(strategy_path.read_text()))
+    report = json.loads((ROOT / "docs" / "calibration" / f"tdhd_{suite}_{family}.json").read_text())
+    assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
+    assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
+    text = strategy_path.read_text()  # calibrated on the make target's run or the shipped copy of it, on held-out demonstrations
+    assert (f"checkpoint=checkpoints/{suite}_{family}.pt" in text or f"checkpoint=runs/{suite}_{family}/policy.pt" in text)
+    assert "split=test" in text
