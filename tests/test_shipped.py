@@ -100,7 +100,7 @@ def test_state_strategy_is_calibrated_with_top_level_thresholds(suite):
 
 
 # -- the diffusion baselines (make train-<suite>-<family>; docs/results.md, "The paper's diffusion baselines")
-BASELINES = [("needle", "rdt")]
+BASELINES = [("needle", "rdt"), ("tissue", "rdt")]
 
 
 @pytest.mark.parametrize("suite,family", BASELINES)
