@@ -158,16 +158,17 @@ def validate(cfg) -> dict:
     return cfg
 
 
-def resolve_takeover(takeover: dict, tasks) -> dict:
+def resolve_takeover(takeover: dict, tasks):
     """A ``takeover`` block (:class:`~tdhd_rl.config_schema.TakeoverConfig`, collect's and
     pretrain's) checked in place: its checkpoint exists, ``max_step`` becomes one non-negative
     integer per task, and ``observation`` is what the checkpoint reads (the env the workers
-    build must serve it)."""
+    build must serve it). Returns the checkpoint's :class:`~tdhd_rl.modules.PolicyConfig`."""
     from tdhd_rl.modules import checkpoint_config
 
     if not Path(takeover["checkpoint"]).is_file():
         raise FileNotFoundError(f"takeover.checkpoint {takeover['checkpoint']} does not exist (train one with python -m tdhd_rl.train).")
-    takeover["observation"] = checkpoint_config(takeover["checkpoint"]).observation
+    config = checkpoint_config(takeover["checkpoint"])
+    takeover["observation"] = config.observation
     limits = takeover["max_step"] if isinstance(takeover["max_step"], dict) else {t: takeover["max_step"] for t in tasks}
     takeover["max_step"] = limits  # per task from here on
     for task in tasks:
@@ -176,7 +177,7 @@ def resolve_takeover(takeover: dict, tasks) -> dict:
         limit = limits[task]
         if isinstance(limit, bool) or not isinstance(limit, int) or limit < 0:
             raise ValueError(f"takeover.max_step for {task} must be a non-negative integer, got {limit!r}.")
-    return takeover
+    return config
 
 
 def run(cfg) -> dict:

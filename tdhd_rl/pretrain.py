@@ -68,10 +68,8 @@ def validate(cfg) -> dict:
     cfg["image_size"] = [int(v) for v in policy.get("image_size", (64, 64))]
     if cfg["takeover"]["checkpoint"] is not None:
         from tdhd_rl.collect import resolve_takeover
-        from tdhd_rl.modules import checkpoint_config
 
-        resolve_takeover(cfg["takeover"], cfg["tasks"])
-        theirs = [int(v) for v in checkpoint_config(cfg["takeover"]["checkpoint"]).image_size]
+        theirs = [int(v) for v in resolve_takeover(cfg["takeover"], cfg["tasks"]).image_size]
         if "image" in cfg["takeover"]["observation"] and theirs != cfg["image_size"]:
             raise ValueError(f"takeover.checkpoint {cfg['takeover']['checkpoint']} reads {theirs} views; the frames are rendered at "
                              f"policy.image_size={cfg['image_size']}: pretrain with the policy group it was trained with.")

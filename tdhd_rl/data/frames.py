@@ -152,17 +152,12 @@ def render_shard(job: tuple) -> dict:
                        render_probability=p, episodes=int(cfg["episodes_per_shard"]),
                        takeover_checkpoint=json.dumps(takeover.get("checkpoint")),
                        takeover_execute=int(takeover.get("execute") or 0))
-    return {"task": task, "shard": shard, "frames": len(frames),
-            "policy_frames": sum(fr["policy_driving"] for fr in frames)}
+    return {"task": task, "shard": shard, "frames": len(frames)}
 
 
 def is_complete_shard(path: Path) -> bool:
     """Whether ``path`` is a readable frame shard (a crash leaves only ``.shard_*.tmp`` strays)."""
-    try:
-        with h5py.File(path, "r") as f:
-            return f.attrs.get("format") == FRAMES_FORMAT
-    except (OSError, KeyError):
-        return False
+    return _shard_split_attr(path) is not None
 
 
 def frame_shards(frames_dirs, split: str) -> list[Path]:
@@ -172,14 +167,21 @@ def frame_shards(frames_dirs, split: str) -> list[Path]:
     dirs = [frames_dirs] if isinstance(frames_dirs, (str, Path)) else list(frames_dirs)
     found = []
     for folder in dirs:
-        shards = sorted(p for p in Path(folder).glob("*/shard_*.hdf5") if is_complete_shard(p))
-        if not shards:
+        splits = {path: _shard_split_attr(path) for path in sorted(Path(folder).glob("*/shard_*.hdf5"))}
+        splits = {path: s for path, s in splits.items() if s is not None}
+        if not splits:
             raise FileNotFoundError(f"no frame shards in {folder} (render them with python -m tdhd_rl.pretrain frames_dir={folder} steps=0).")
-        for path in shards:
-            with h5py.File(path, "r") as f:
-                if f.attrs["split"] == split:
-                    found.append(path)
+        found += [path for path, s in splits.items() if s == split]
     return found
+
+
+def _shard_split_attr(path: Path) -> str | None:
+    """A complete shard's ``attrs["split"]`` (None for anything else)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs["split"] if f.attrs.get("format") == FRAMES_FORMAT else None
+    except (OSError, KeyError):
+        return None
 
 
 def load_frames(paths, *, cameras=keys.CAMERAS) -> tuple[TensorDict, tuple]:

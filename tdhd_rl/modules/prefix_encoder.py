@@ -304,9 +304,8 @@ class PrefixEncoder(TensorDictModuleBase):
         """Each view's estimate of the object labels ``[N, V, D]`` (metres, the tracked layout) for
         the observations in ``tensordict`` (batched ``[N]``): :meth:`locate` in the labels' units,
         what the diagnostics read (the policy itself reads :meth:`object_estimate`)."""
-        if self.localization_head is None:
-            raise ValueError("PrefixEncoder.localize needs the localization head (localization_weight > 0).")
-        return self.localization_head.normalizer.unnormalize(self.locate(tensordict))
+        estimate = self.locate(tensordict)  # (refuses an encoder without the head)
+        return self.localization_head.normalizer.unnormalize(estimate)
 
     def forward(self, tensordict: TensorDictBase, *, keypoints: bool = False) -> TensorDictBase:
         """Write the prefix KV cache, its mask and the normalized state; with ``keypoints=True``
