@@ -3,6 +3,7 @@
     python benchmarks/policy_latency.py [--variant pi05] [--repeats 50] [--threads 2] [--device cuda]
     python benchmarks/policy_latency.py --policy pi0_state [--tracked-dim 9]   # a conf/policy/*.yaml
     python benchmarks/policy_latency.py --families flow rdt octo              # the families side by side
+    python benchmarks/policy_latency.py --compile                             # the denoiser head through torch.compile
 
 ``--families`` times each policy family (``PolicyConfig.family``: flow matching, the RDT-style and
 the Octo-style diffusion baselines, DDIM with as many steps as the flow's Euler loop) on the same
@@ -15,8 +16,10 @@ interleaved: each repeat times one call of each, in alternating order, so that t
 load hits both alike; b/a is the median of the per-repeat ratios. Then (c) the naive pair (two
 full K = 1 passes, prefix recomputed) and the prefix encoder's and the Euler loop's shares of
 (a). Prints b/a and b next to the targets (b/a <= 1.15; b <= 25 ms, one 30 Hz control period)
-and b/c next to its target (<= 0.65). Observations come from a real env reset at the policy's
-image size, reduced to the entries the policy reads; a policy with "state" in its observation
+and b/c next to its target (<= 0.65). ``--compile`` times all of it with the denoiser's per-step
+head through ``torch.compile`` (``policy.set_compiled(True)``; the warm-up calls compile) and
+then each K compiled against an eager copy of the same weights, interleaved. Observations come
+from a real env reset at the policy's image size, reduced to the entries the policy reads; a policy with "state" in its observation
 mode gets a random tracked state of ``--tracked-dim`` dims beside them (the env's own tracker
 output where the env publishes one). ``--device cuda`` runs the policy on the GPU (the observation is copied there once;
 each timed call ends with ``torch.cuda.synchronize()`` so the time is the kernels', not their
@@ -25,6 +28,7 @@ launch).
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import platform
 import statistics
@@ -157,6 +161,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--num-steps", type=int, default=None, help="Euler steps (default: the config's)")
     parser.add_argument("--device", default="cpu", help="where the policy runs: cpu or cuda (cuda:0)")
+    parser.add_argument("--compile", action="store_true",
+                        help="time the policy with its denoiser head through torch.compile (policy.set_compiled), and "
+                             "print compiled / eager per K, timed interleaved in the same run")
     parser.add_argument("--families", nargs="+", default=None, choices=["flow", "rdt", "octo"],
                         help="time these policy families side by side instead (same base config)")
     args = parser.parse_args(argv)
@@ -180,6 +187,9 @@ def main(argv=None) -> dict:
     pair = make_policy({**overrides, "num_samples": 2}, tokenizer=tokenizer, seed=0).eval()
     pair.load_state_dict(single.state_dict())
     single.to(device), pair.to(device)
+    eager = (copy.deepcopy(single), copy.deepcopy(pair)) if args.compile else None
+    if args.compile:
+        single.set_compiled(True), pair.set_compiled(True)
     cfg = single.config
     env = make_env("needle_reach", image_size=cfg.image_size, seed=0)
     obs = env.reset()
@@ -192,6 +202,9 @@ def main(argv=None) -> dict:
         prefix = median_ms(lambda: single.encoder(obs.clone()), args.repeats, sync)
         cached = single.encoder(obs.clone())
         euler = median_ms(lambda: single.sampler(cached.clone()), args.repeats, sync)
+        if eager:  # compiled against eager, per K, interleaved
+            speedups = [interleaved_ms(lambda e=e: e(obs.clone()), lambda p=p: p(obs.clone()), args.repeats, sync)
+                        for e, p in zip(eager, (single, pair))]
 
     n_enc = sum(p.numel() for p in single.encoder.parameters())
     n_exp = sum(p.numel() for p in single.sampler.parameters())
@@ -212,7 +225,13 @@ def main(argv=None) -> dict:
     print(f"(c) naive pair, prefix recomputed   {c:7.2f} ms")
     print(f"b/a = {ratio:.3f} (median of {args.repeats} interleaved pairs)   target <= 1.15: {'OK' if ratio <= 1.15 else 'MISSED'}")
     print(f"b/c = {b / c:.2f}   target <= 0.65: {'OK' if b / c <= 0.65 else 'MISSED'}")
-    return {"a": a, "b": b, "b/a": ratio, "c": c, "prefix": prefix, "euler": euler}
+    out = {"a": a, "b": b, "b/a": ratio, "c": c, "prefix": prefix, "euler": euler}
+    if eager:
+        for k, (ms_eager, ms_compiled, r) in zip((1, 2), speedups):
+            print(f"compiled / eager, K={k}: {r:.3f} (median of {args.repeats} interleaved pairs; {ms_compiled:.2f} vs "
+                  f"{ms_eager:.2f} ms)")
+            out[f"compiled/eager K={k}"] = r
+    return out
 
 
 if __name__ == "__main__":

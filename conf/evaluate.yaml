@@ -33,6 +33,8 @@ rtc:                        # real-time chunking (Black et al. 2025) on top of a
   max_guidance_weight: 5.0  # beta, the clip of the guidance weight (the paper's)
 threads: 2
 device: cpu                 # or cuda (cuda:0): the policy on the GPU; the envs and the execution stack stay on the CPU
+compile: false              # true: the denoiser's per-step head through torch.compile (each batch shape's
+                            # first chunk compiles, tens of seconds on a CPU; docs/benchmarks.md, "Policy latency")
 out_dir: ${hydra:runtime.output_dir}
 env:
   observation: null         # null: the checkpoint's observation mode (image, state, image+state); one

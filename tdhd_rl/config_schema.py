@@ -153,6 +153,7 @@ class EvaluateConfig:
     rtc: RTCConfig = field(default_factory=RTCConfig)
     threads: int = 2
     device: str = "cpu"  #: where the policy runs (the envs and the execution stack stay on the CPU)
+    compile: bool = False  #: the denoiser's per-step head through torch.compile (policy.set_compiled)
     out_dir: str = "."
     video: VideoConfig = field(default_factory=VideoConfig)
     strategy_name: Optional[str] = None  #: the conf/strategy choice; the app sets it from Hydra's choices
@@ -189,6 +190,7 @@ class DeployConfig:
     episodes: int = 1
     hold_steps: int = 0
     threads: int = 2
+    compile: bool = False  #: the denoiser's per-step head through torch.compile (policy.set_compiled)
     out_dir: str = "."
 
     def __post_init__(self):

@@ -22,7 +22,7 @@ from torchrl.envs import TransformedEnv
 from tdhd_rl import keys
 from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import DeployConfig, checked
-from tdhd_rl.modules import load_policy
+from tdhd_rl.modules import compiled, load_policy
 from tdhd_rl.observation import check_env_serves, env_observation
 from tdhd_rl.transforms import execution_stack
 
@@ -43,6 +43,8 @@ def build(cfg: dict):
     The env's observation mode is ``env.observation``, or the checkpoint's when it is null (the
     default); one that lacks a group the checkpoint reads fails, naming both."""
     policy = load_policy(cfg["checkpoint"]).eval()
+    if cfg.get("compile"):
+        compiled(policy, key="compile")
     strategy = instantiate(cfg["strategy"])
     env_cfg = dict(cfg["env"])
     observation = env_observation(policy.observation, env_cfg.pop("observation", None), checkpoint=cfg["checkpoint"])

@@ -37,7 +37,7 @@ from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.envs.platform import SceneConfig
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT
 from tdhd_rl.metrics import hierarchical_rates, switch_jerk
-from tdhd_rl.modules import load_policy
+from tdhd_rl.modules import compiled, load_policy
 from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
 from tdhd_rl.transforms import MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
 
@@ -251,6 +251,8 @@ def evaluate(cfg, policy=None) -> dict:
             return done
     torch.set_num_threads(int(cfg["threads"]))
     policy = (load_policy(cfg["checkpoint"]) if policy is None else policy).eval().to(cfg["device"])
+    if cfg.get("compile"):
+        compiled(policy, key="compile")
     cfg = {**cfg, "policy_method": policy.config.method,
            "observation": env_observation(policy.observation, cfg["env"].get("observation"), checkpoint=cfg["checkpoint"])}
     strategy, makers = build(cfg, policy)  # the execution stack sets the policy's K for the strategy

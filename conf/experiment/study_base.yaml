@@ -18,7 +18,7 @@ hydra:
   job:
     config:
       override_dirname:
-        exclude_keys: [experiment, threads, device, hydra.launcher.n_jobs]
+        exclude_keys: [experiment, threads, device, compile, hydra.launcher.n_jobs]
   sweeper:
     params:
       +delay: d0,hold_d3,concurrent_d3

@@ -7,6 +7,7 @@
 >>> td = policy(env.reset())                    # ("vla_action", "samples") [K, H, A]  # doctest: +SKIP
 """
 from tdhd_rl.modules.action_expert import ActionExpert
+from tdhd_rl.modules.compiled import compiled
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.normalization import ActionFrame, Normalizer, compute_stats
 from tdhd_rl.modules.policy import FlowMatchingLoss, FlowMatchingPolicy, checkpoint_config, load_policy, make_loss, make_policy, save_policy
@@ -23,6 +24,7 @@ __all__ = [
     "PolicyConfig",
     "PrefixEncoder",
     "checkpoint_config",
+    "compiled",
     "compute_stats",
     "euler_integrate",
     "load_policy",

@@ -6,6 +6,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from tdhd_rl.modules.compiled import CompilableHead
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import ExpertLayer, RMSNorm, time_embedding
 
@@ -21,7 +22,7 @@ class ExpertContext(NamedTuple):
     state_token: torch.Tensor | None  #: pi0: the embedded state ``[N, 1, w]`` (the suffix's first token); pi05: None
 
 
-class ActionExpert(nn.Module):
+class ActionExpert(CompilableHead, nn.Module):
     """A smaller transformer over the H action tokens that attends to the prefix KV cache.
 
     - ``pi0`` (Black et al. 2024; openpi ``pi0.py``): the suffix is ``[state, a_0 .. a_H-1]``;
@@ -111,9 +112,10 @@ class ActionExpert(nn.Module):
         tau = torch.as_tensor(tau, dtype=x.dtype, device=x.device)
         return (x - out) / (tau.reshape(-1, 1, 1) if tau.dim() else tau)
 
-    def head(self, x, cond, context: ExpertContext) -> torch.Tensor:
+    def eager_head(self, x, cond, context: ExpertContext) -> torch.Tensor:
         """The output head's prediction ``[N, H, A]`` (arguments as :meth:`velocity`): the
-        velocity, or the clean chunk with ``config.prediction = "sample"``."""
+        velocity, or the clean chunk with ``config.prediction = "sample"``. :meth:`head` runs it,
+        through ``torch.compile`` after ``set_compiled(True)`` (:mod:`~tdhd_rl.modules.compiled`)."""
         cfg = self.config
         mods = cond.unbind(-3)
         tokens = self.action_in(x) + self.pos

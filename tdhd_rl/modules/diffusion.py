@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from tdhd_rl import keys
+from tdhd_rl.modules.compiled import CompilableHead
 from tdhd_rl.modules.config import PolicyConfig
 from tdhd_rl.modules.layers import ExpertLayer, RMSNorm, time_embedding
 from tdhd_rl.modules.policy import FlowMatchingLoss
@@ -63,7 +64,7 @@ class _ResBlock(nn.Module):
         return x + self.net(x)
 
 
-class OctoHead(nn.Module):
+class OctoHead(CompilableHead, nn.Module):
     """Octo-style denoiser: readout tokens over the prefix, then a residual MLP over the chunk.
 
     ``context`` runs ``readout_tokens`` learned tokens through ``depth`` layers, each attending to
@@ -114,9 +115,9 @@ class OctoHead(nn.Module):
             embedding = embedding + self.state_in(state)
         return embedding.repeat_interleave(num_samples, dim=0)  # trajectory-major, as the samples are laid out
 
-    def head(self, x, cond, context: torch.Tensor) -> torch.Tensor:
+    def eager_head(self, x, cond, context: torch.Tensor) -> torch.Tensor:
         """``x`` ``[N, H, A]``, ``cond`` ``[N, w]`` or ``[w]`` (one timestep for all), ``context``
-        ``[N, w]`` -> the predicted noise ``[N, H, A]``."""
+        ``[N, w]`` -> the predicted noise ``[N, H, A]`` (:meth:`head` runs it, compiled or not)."""
         cond = cond.expand(x.shape[0], -1)
         h = self.inp(torch.cat([x.flatten(1), context, cond], dim=-1))
         return self.out(self.blocks(h)).view_as(x)

@@ -143,6 +143,21 @@ class FlowMatchingPolicy(TensorDictSequential):
         self.in_keys = base + (list(self.sampler.GUIDANCE_KEYS) if max_guidance_weight is not None else [])
         return self
 
+    @property
+    def compiled(self) -> bool:
+        """Whether the denoiser's per-step head runs through ``torch.compile`` (:meth:`set_compiled`)."""
+        return self.sampler.expert.compiled
+
+    def set_compiled(self, enabled: bool) -> FlowMatchingPolicy:
+        """Run the denoiser's per-step head (the ten calls of an Euler or DDIM loop) through
+        ``torch.compile`` from now on, or stop; returns the policy (:mod:`~tdhd_rl.modules.compiled`).
+
+        The first chunk of each batch shape compiles (tens of seconds on a CPU); the chunks agree
+        with the eager ones to float32 rounding, not bit for bit. Evaluate's ``compile=true`` and
+        ``benchmarks/policy_latency.py --compile`` call it."""
+        self.sampler.expert.set_compiled(enabled)
+        return self
+
     def unnormalizer(self, **kwargs):
         """A :class:`~tdhd_rl.transforms.UnnormalizeChunk` with a copy of this policy's action
         statistics and action frame (relative dims are made absolute against the observed state).
