@@ -13,8 +13,8 @@ checkpoint: checkpoints/pi0_needle.pt
 episodes: 1
 hold_steps: 0                # real inference time is spent in wall clock; no simulated holds
 threads: 2
-compile: false               # true: the denoiser's per-step head through torch.compile (compiled before
-                             # the latency check; docs/benchmarks.md, "Policy latency")
+compile: false               # true: the denoiser's per-step head through torch.compile (the latency
+                             # check's first, untimed call compiles it; docs/benchmarks.md, "Policy latency")
 out_dir: ${hydra:runtime.output_dir}
 env:
   observation: null          # null: the checkpoint's observation mode (image, state, image+state); one

@@ -43,8 +43,7 @@ class CompilableHead:
         return self._compiled_head(x, cond, context)
 
     def __getstate__(self):
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
-        state = dict(state)
+        state = dict(super().__getstate__())  # nn.Module's
         state.pop("_compiled_head", None)  # compiled again, lazily, where it is unpickled
         return state
 

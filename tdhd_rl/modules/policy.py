@@ -153,8 +153,8 @@ class FlowMatchingPolicy(TensorDictSequential):
         ``torch.compile`` from now on, or stop; returns the policy (:mod:`~tdhd_rl.modules.compiled`).
 
         The first chunk of each batch shape compiles (tens of seconds on a CPU); the chunks agree
-        with the eager ones to float32 rounding, not bit for bit. Evaluate's ``compile=true`` and
-        ``benchmarks/policy_latency.py --compile`` call it."""
+        with the eager ones to float32 rounding, not bit for bit. Evaluate's and deploy's
+        ``compile=true`` and ``benchmarks/policy_latency.py --compile`` call it."""
         self.sampler.expert.set_compiled(enabled)
         return self
 
