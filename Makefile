@@ -12,8 +12,8 @@
 #                   policies (checkpoints/needle_state.pt, tissue_state.pt and their TDHD strategies)
 # make train-needle-octo / train-needle-rdt / train-tissue-octo / train-tissue-rdt : the diffusion baselines on the state recipes'
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
-# make train-needle-image : the needle image policy in the estimated object frame, from nothing (runs/image/needle_est;
-#                   not shipped: its reach at s = 25 is below the target, docs/results.md)
+# make train-needle-image : the needle image policy in the estimated object frame, from nothing
+#                   (checkpoints/needle_image.pt and its TDHD strategy tdhd_needle_image; docs/results.md)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -154,7 +154,8 @@ train-needle-image: $(STAMP)
 		init_stem=runs/image/pretrain_needle_w128/stem.pt out_dir=$(NEEDLE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
 		'augment_cameras=[exterior]' threads=2
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(NEEDLE_IMAGE_RUN)/policy.pt data_dir=data/needle_img_suite 'tasks=[needle]' \
-		out=$(NEEDLE_IMAGE_RUN)/tdhd_needle_image.yaml
+		out=conf/strategy/tdhd_needle_image.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp $(NEEDLE_IMAGE_RUN)/policy.pt checkpoints/needle_image.pt
 
 reproduce: reproduce-needle reproduce-tissue
 

@@ -125,3 +125,26 @@ def test_baseline_checkpoint_is_its_family_on_the_state_recipe(suite, family):
     text = strategy_path.read_text()  # calibrated on the make target's run or the shipped copy of it, on held-out demonstrations
     assert (f"checkpoint=checkpoints/{suite}_{family}.pt" in text or f"checkpoint=runs/{suite}_{family}/policy.pt" in text)
     assert "split=test" in text
+
+
+# -- the image policy in the estimated object frame (make train-needle-image; docs/results.md)
+def test_image_checkpoint_reads_the_views_and_is_calibrated():
+    from tdhd_rl.envs.tasks import instructions
+    from tdhd_rl.modules import load_policy
+    from tdhd_rl.transforms import TDHDTransform
+
+    checkpoint = ROOT / "checkpoints" / "needle_image.pt"
+    assert checkpoint.stat().st_size <= 20 * 2 ** 20
+    policy = load_policy(checkpoint)
+    cfg = policy.config
+    assert cfg.observation == "image" and policy.encoder.stem is not None and tuple(cfg.image_size) == (64, 64)
+    assert cfg.delta_reference == "estimate" and tuple(cfg.estimate_cameras) == ("left_wrist",) and cfg.horizon == 25
+    for text in instructions(["needle"]):
+        policy.tokenizer.encode(text, strict=True)
+    strategy_path = ROOT / "conf" / "strategy" / "tdhd_needle_image.yaml"
+    strategy = instantiate(yaml.safe_load(strategy_path.read_text()))
+    report = json.loads((ROOT / "docs" / "calibration" / "tdhd_needle_image.json").read_text())
+    assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
+    assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
+    text = strategy_path.read_text()
+    assert "checkpoint=runs/image/needle_est/policy.pt" in text and "split=test" in text

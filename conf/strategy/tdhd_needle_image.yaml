@@ -1,0 +1,11 @@
+# TDHDTransform thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
+#   checkpoint=runs/image/needle_est/policy.pt data_dir=data/needle_img_suite split=test
+#   observations=1024 quantile=0.95 seed=0
+# on those chunks the rule picks a mean executed length of 16.88 steps.
+_target_: tdhd_rl.transforms.TDHDTransform
+theta_abs: 0.0447188
+r_thresh: 2.78286
+s_min: 5
+s_max: 25
+xi: 1.0e-06
+num_samples: 2
