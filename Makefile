@@ -14,6 +14,7 @@
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
 # make train-needle-image : the needle image policy in the estimated object frame, from nothing
 #                   (checkpoints/needle_image.pt and its TDHD strategy tdhd_needle_image; docs/results.md)
+# make train-tissue-image : the same for the tissue suite (checkpoints/tissue_image.pt, tdhd_tissue_image)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -40,7 +41,7 @@ TISSUE_STATE_EPISODES ?= 400
 NEEDLE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' observation=state out_dir=data/needle_suite episodes_per_task=$(NEEDLE_STATE_EPISODES) seed=20000
 TISSUE_STATE_COLLECT = $(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' observation=state out_dir=data/tissue_suite episodes_per_task=$(TISSUE_STATE_EPISODES) seed=20000
 
-.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt train-needle-image reproduce reproduce-needle reproduce-tissue clean
+.PHONY: install test test-slow demo demo-image demo-tissue demo-mock train-demo train-tissue train-needle-state train-tissue-state train-needle-octo train-needle-rdt train-tissue-octo train-tissue-rdt train-needle-image train-tissue-image reproduce reproduce-needle reproduce-tissue clean
 
 install: $(STAMP)
 
@@ -156,6 +157,23 @@ train-needle-image: $(STAMP)
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(NEEDLE_IMAGE_RUN)/policy.pt data_dir=data/needle_img_suite 'tasks=[needle]' \
 		out=conf/strategy/tdhd_needle_image.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp $(NEEDLE_IMAGE_RUN)/policy.pt checkpoints/needle_image.pt
+
+# the tissue image policy, the needle recipe with the tissue state recipe's action settings: 600
+# labelled whole-suite episodes with the three views (data seed 20000), the width-128 stem pretrained
+# on the tissue subtasks' labelled expert frames, pi0_localize_estimate_staged (the left arm's targets
+# from the head's lesion point, the right arm's from its cut target; per-stage action statistics),
+# stage-balanced batches, H = 25, the sample head, 10000 steps of batch 64 on two threads
+TISSUE_IMAGE_RUN ?= runs/image/tissue_est
+train-tissue-image: $(STAMP)
+	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' out_dir=data/tissue_img_suite episodes_per_task=600 seed=20000
+	$(BIN)/python -m tdhd_rl.pretrain suite=tissue policy.width=128 policy.depth=3 out_dir=runs/image/pretrain_tissue_w128
+	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_localize_estimate_staged balance=stage policy.width=128 \
+		policy.depth=3 policy.horizon=25 policy.prediction=sample data_dir=data/tissue_img_suite \
+		init_stem=runs/image/pretrain_tissue_w128/stem.pt out_dir=$(TISSUE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
+		'augment_cameras=[exterior]' threads=2
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_IMAGE_RUN)/policy.pt data_dir=data/tissue_img_suite 'tasks=[tissue]' \
+		out=conf/strategy/tdhd_tissue_image.yaml report_dir=docs/calibration
+	mkdir -p checkpoints && cp $(TISSUE_IMAGE_RUN)/policy.pt checkpoints/tissue_image.pt
 
 reproduce: reproduce-needle reproduce-tissue
 

@@ -134,3 +134,35 @@ def test_evaluation_executes_chunks_in_the_estimated_frame(tmp_path):
     checkpoint = save_policy(policy(horizon=12), tmp_path / "policy.pt")
     metrics = evaluate(eval_cfg(checkpoint, tmp_path / "eval", "fixed", **{"strategy.s": 5}))
     assert metrics["episodes"] == 3
+
+
+def test_the_staged_estimate_config_normalizes_each_stage_relative_to_the_labels(labelled, tmp_path):  # noqa: F811
+    # pi0_localize_estimate_staged (the tissue image recipe): the estimated frame with one row of
+    # action statistics per stage, each of the targets relative to the labels
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from tdhd_rl.config_schema import TrainConfig, checked
+    from tdhd_rl.modules.normalization import compute_stats
+    from tdhd_rl.train import Trainer
+
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        composed = compose(config_name="train", overrides=["policy=pi0_localize_estimate_staged", "out_dir=/tmp/unused"])
+    composed = checked(TrainConfig, composed)["policy"]
+    assert composed["delta_reference"] == "estimate" and composed["stage_stats"] and list(composed["stats_instructions"]) == []
+    small = {**{k: v for k, v in ESTIMATE.items() if k not in ("localization_dim", "delta_state_dims")},
+             "delta_state_dims": [], "stage_stats": True, "stats_instructions": []}
+    trainer = Trainer(train_cfg(labelled, tmp_path / "run", policy=small))
+    suite = SUITES["needle"]
+    assert trainer.policy.config.stats_instructions == tuple(suite.instructions[s] for s in suite.stages)
+    rel = trainer.train_set.delta_targets(trainer.policy.action_frame)
+    mean = trainer.policy.action_normalizer.mean
+    assert mean.shape == (len(suite.stages), 14)
+    # the collection holds reach episodes only: the reach row is theirs, the stages without samples pool them
+    torch.testing.assert_close(mean[0], compute_stats(rel)["mean"])
+    torch.testing.assert_close(mean[1], mean[0])
+    trainer.run()
+    restored = load_policy(tmp_path / "run" / "policy.pt")
+    assert restored.config.stage_stats and restored.config.delta_reference == "estimate"
