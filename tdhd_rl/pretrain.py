@@ -11,7 +11,7 @@ Two resumable stages (docs/policy.md, "Localization pretraining"):
    trained on those frames alone with the localization loss the policy trains with
    (:func:`~tdhd_rl.modules.localization.localization_loss`), AdamW, cosine schedule; the
    held-out shards' median error [mm] of each view's estimate of the suite's first tracked point
-   is logged every ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``:
+   (and of its other object-frame points, ``.../<point>/<camera>``) is logged every ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``:
    the reach's frames, the object not yet held, are where the views alone must locate it).
    ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`) starts a policy: ``python -m tdhd_rl.train policy=<the same group> init_stem=<out_dir>/stem.pt``.
 
@@ -162,6 +162,8 @@ class Pretrainer:
         if layout != expected:
             raise ValueError(f"the frames in {cfg['frames_dir']} have the tracked layout {layout}; suite={cfg['suite']} has {expected}.")
         self.layout = layout
+        # the other points an arm's targets are relative to (Suite.object_frame: the tissue's cut target)
+        self.frame_points = tuple(dict.fromkeys(p for _, p in SUITES[cfg["suite"]].object_frame if p != layout[0][0]))
         labels = self.train_set.get(keys.OBJECT_LABELS)
         self.config = config = PolicyConfig(**{**cfg["policy"], "localization_dim": int(labels.shape[-1])})
         torch.manual_seed(cfg["seed"])
@@ -226,19 +228,26 @@ class Pretrainer:
     def validation(self) -> dict:
         """``val_localization_mm/<camera>`` (median) and ``val_localization_p90_mm/<camera>`` of
         each view's error on the suite's first tracked point, over the held-out frames, and the
-        same per task (``val_localization_mm/<task>/<camera>``, ...)."""
-        errors = []  # (GroupNorm, no dropout: training and evaluation modes compute alike)
+        same per task (``val_localization_mm/<task>/<camera>``, ...); for each other point of the
+        suite's object frame (the tissue's cut target) ``val_localization_mm/<point>/<camera>``
+        and its p90, over every held-out frame and per task (``.../<point>/<task>/<camera>``)."""
+        names = (self.layout[0][0], *self.frame_points)
+        errors = {name: [] for name in names}  # (GroupNorm, no dropout: training and evaluation modes compute alike)
         for start in range(0, self.val_set.shape[0], 256):
             batch = self.val_set[start:start + 256]
-            errors.append(localization_errors(self.head, self.predict(batch), batch.get(keys.OBJECT_LABELS), self.layout)[self.layout[0][0]])
-        err = torch.cat(errors) * 1000.0  # [N, V] mm
+            found = localization_errors(self.head, self.predict(batch), batch.get(keys.OBJECT_LABELS), self.layout)
+            for name in names:
+                errors[name].append(found[name])
         metrics = {}
-        for v, cam in enumerate(self.config.cameras):
-            metrics[f"val_localization_mm/{cam}"] = float(err[:, v].median())
-            metrics[f"val_localization_p90_mm/{cam}"] = float(err[:, v].quantile(0.9))
-            for task, (start, end) in self.val_tasks.items():
-                metrics[f"val_localization_mm/{task}/{cam}"] = float(err[start:end, v].median())
-                metrics[f"val_localization_p90_mm/{task}/{cam}"] = float(err[start:end, v].quantile(0.9))
+        for name in names:
+            err = torch.cat(errors[name]) * 1000.0  # [N, V] mm
+            prefix = "" if name == self.layout[0][0] else f"{name}/"
+            for v, cam in enumerate(self.config.cameras):
+                metrics[f"val_localization_mm/{prefix}{cam}"] = float(err[:, v].median())
+                metrics[f"val_localization_p90_mm/{prefix}{cam}"] = float(err[:, v].quantile(0.9))
+                for task, (start, end) in self.val_tasks.items():
+                    metrics[f"val_localization_mm/{prefix}{task}/{cam}"] = float(err[start:end, v].median())
+                    metrics[f"val_localization_p90_mm/{prefix}{task}/{cam}"] = float(err[start:end, v].quantile(0.9))
         return metrics
 
     def run(self, until: int | None = None) -> dict:

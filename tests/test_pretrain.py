@@ -165,3 +165,19 @@ def test_load_frames_refuses_other_files(demos):
 
     with pytest.raises(ValueError, match="not a frame shard"):
         load_frames(episode_files(demos, ["needle_reach"], "train"))
+
+
+def test_the_other_object_frame_points_are_measured_per_view(tmp_path):
+    # the tissue's right arm works relative to the cut target: its error is logged beside the lesion point's
+    from tdhd_rl.modules.localization import localization_errors
+
+    trainer = Pretrainer(pretrain_cfg(tmp_path, suite="tissue", tasks=["tissue_lift"], steps=0))
+    assert trainer.layout[0][0] == "lesion_point" and trainer.frame_points == ("cut_target",)
+    metrics = trainer.validation()
+    batch = trainer.val_set
+    cut = localization_errors(trainer.head, trainer.predict(batch), batch.get(keys.OBJECT_LABELS), trainer.layout)["cut_target"]
+    for v, cam in enumerate(keys.CAMERAS):
+        expected = float((cut[:, v] * 1000.0).median())
+        assert metrics[f"val_localization_mm/cut_target/{cam}"] == pytest.approx(expected)
+        assert metrics[f"val_localization_mm/cut_target/tissue_lift/{cam}"] == pytest.approx(expected)
+        assert metrics[f"val_localization_mm/{cam}"] != metrics[f"val_localization_mm/cut_target/{cam}"]
