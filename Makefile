@@ -161,14 +161,15 @@ train-needle-image: $(STAMP)
 # the tissue image policy, the needle recipe with the tissue state recipe's action settings: 600
 # labelled whole-suite episodes with the three views (data seed 20000), the width-128 stem pretrained
 # on the tissue subtasks' labelled expert frames, pi0_localize_estimate_staged (the left arm's targets
-# from the head's lesion point, the right arm's from its cut target; per-stage action statistics),
+# from the left wrist view's estimate of the lesion point, the right arm's from its estimate of the
+# cut target: the view the pretrained head locates both best from; per-stage action statistics),
 # stage-balanced batches, H = 25, the sample head, 10000 steps of batch 64 on two threads
 TISSUE_IMAGE_RUN ?= runs/image/tissue_est
 train-tissue-image: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' out_dir=data/tissue_img_suite episodes_per_task=600 seed=20000
 	$(BIN)/python -m tdhd_rl.pretrain suite=tissue policy.width=128 policy.depth=3 out_dir=runs/image/pretrain_tissue_w128
-	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_localize_estimate_staged balance=stage policy.width=128 \
-		policy.depth=3 policy.horizon=25 policy.prediction=sample data_dir=data/tissue_img_suite \
+	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_localize_estimate_staged 'policy.estimate_cameras=[left_wrist]' \
+		balance=stage policy.width=128 policy.depth=3 policy.horizon=25 policy.prediction=sample data_dir=data/tissue_img_suite \
 		init_stem=runs/image/pretrain_tissue_w128/stem.pt out_dir=$(TISSUE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
 		'augment_cameras=[exterior]' threads=2
 	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_IMAGE_RUN)/policy.pt data_dir=data/tissue_img_suite 'tasks=[tissue]' \
