@@ -11,8 +11,9 @@ Two resumable stages (docs/policy.md, "Localization pretraining"):
    trained on those frames alone with the localization loss the policy trains with
    (:func:`~tdhd_rl.modules.localization.localization_loss`), AdamW, cosine schedule; the
    held-out shards' median error [mm] of each view's estimate of the suite's first tracked point
-   (and of its other object-frame points, ``.../<point>/<camera>``) is logged every ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``:
-   the reach's frames, the object not yet held, are where the views alone must locate it).
+   (and of its other object-frame points, ``.../<point>/<camera>``) is logged every
+   ``eval_every`` steps, over all of them and per task (``.../<task>/<camera>``: the reach's
+   frames, the object not yet held, are where the views alone must locate it).
    ``out_dir/stem.pt`` (:func:`~tdhd_rl.modules.localization.save_stem`) starts a policy: ``python -m tdhd_rl.train policy=<the same group> init_stem=<out_dir>/stem.pt``.
 
 The head reads each view's keypoints and the proprioception normalized with the frames' own
