@@ -14,8 +14,8 @@
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
 # make train-needle-image : the needle image policy in the estimated object frame, from nothing
 #                   (checkpoints/needle_image.pt and its TDHD strategy tdhd_needle_image; docs/results.md)
-# make train-tissue-image : the same for the tissue suite (checkpoints/tissue_image.pt, tdhd_tissue_image;
-#                   not run to its end yet: nothing of it is shipped)
+# make train-tissue-image : the same for the tissue suite (checkpoints/tissue_image.pt and tdhd_tissue_image;
+#                   docs/results.md)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0

@@ -128,23 +128,28 @@ def test_baseline_checkpoint_is_its_family_on_the_state_recipe(suite, family):
 
 
 # -- the image policy in the estimated object frame (make train-needle-image; docs/results.md)
-def test_image_checkpoint_reads_the_views_and_is_calibrated():
+# the image policies of make train-needle-image / make train-tissue-image: their run folders
+IMAGE_RUNS = {"needle": "needle_est", "tissue": "tissue_est"}
+
+
+@pytest.mark.parametrize("suite", SUITES)
+def test_image_checkpoint_reads_the_views_and_is_calibrated(suite):
     from tdhd_rl.envs.tasks import instructions
     from tdhd_rl.modules import load_policy
     from tdhd_rl.transforms import TDHDTransform
 
-    checkpoint = ROOT / "checkpoints" / "needle_image.pt"
+    checkpoint = ROOT / "checkpoints" / f"{suite}_image.pt"
     assert checkpoint.stat().st_size <= 20 * 2 ** 20
     policy = load_policy(checkpoint)
     cfg = policy.config
     assert cfg.observation == "image" and policy.encoder.stem is not None and tuple(cfg.image_size) == (64, 64)
     assert cfg.delta_reference == "estimate" and tuple(cfg.estimate_cameras) == ("left_wrist",) and cfg.horizon == 25
-    for text in instructions(["needle"]):
+    for text in instructions([suite]):
         policy.tokenizer.encode(text, strict=True)
-    strategy_path = ROOT / "conf" / "strategy" / "tdhd_needle_image.yaml"
+    strategy_path = ROOT / "conf" / "strategy" / f"tdhd_{suite}_image.yaml"
     strategy = instantiate(yaml.safe_load(strategy_path.read_text()))
-    report = json.loads((ROOT / "docs" / "calibration" / "tdhd_needle_image.json").read_text())
+    report = json.loads((ROOT / "docs" / "calibration" / f"tdhd_{suite}_image.json").read_text())
     assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
     assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
     text = strategy_path.read_text()
-    assert "checkpoint=runs/image/needle_est/policy.pt" in text and "split=test" in text
+    assert f"checkpoint=runs/image/{IMAGE_RUNS[suite]}/policy.pt" in text and "split=test" in text
