@@ -127,11 +127,8 @@ def test_baseline_checkpoint_is_its_family_on_the_state_recipe(suite, family):
     assert "split=test" in text
 
 
-# -- the image policy in the estimated object frame (make train-needle-image; docs/results.md)
-# the image policies of make train-needle-image / make train-tissue-image: their run folders
-IMAGE_RUNS = {"needle": "needle_est", "tissue": "tissue_est"}
-
-
+# -- the image policies in the estimated object frame (make train-needle-image / train-tissue-image;
+#    their runs in runs/image/<suite>_est; docs/results.md)
 @pytest.mark.parametrize("suite", SUITES)
 def test_image_checkpoint_reads_the_views_and_is_calibrated(suite):
     from tdhd_rl.envs.tasks import instructions
@@ -152,4 +149,4 @@ def test_image_checkpoint_reads_the_views_and_is_calibrated(suite):
     assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
     assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
     text = strategy_path.read_text()
-    assert f"checkpoint=runs/image/{IMAGE_RUNS[suite]}/policy.pt" in text and "split=test" in text
+    assert f"checkpoint=runs/image/{suite}_est/policy.pt" in text and "split=test" in text
