@@ -5,12 +5,18 @@ the checkpoint's observation mode, and prints per step: the arm's measured TCP m
 (privileged ``--point``, e.g. the needle grasp point or the next connection to cut), the
 commanded target minus the point, the jaw command and the measured jaw opening, in mm. Per
 episode: success, steps, and the steps where the jaw command crossed to closed (where the arm
-was then). docs/results.md reads the needle pick, the tissue reach and resection this way.
+was then, and the privileged ``--counters`` then, e.g. the tissue's ``cuts tears connections``).
+A policy in the estimated object frame (``delta_reference="estimate"``) also reports, at each
+replan, how far its own estimate of the arm's reference (the point its chunk is relative to) is
+from ``--point``: perception's share of where the arm goes. docs/results.md reads the needle
+pick, the tissue reach and resection this way.
 
     python scripts/rollout_trace.py --checkpoint checkpoints/needle_state.pt --task needle_pick \\
         --arm left --point left_grasp_point --episodes 4 --verbose
     python scripts/rollout_trace.py --checkpoint checkpoints/tissue_state.pt --task tissue_resection \\
         --arm right --point cut_target --episodes 4
+    python scripts/rollout_trace.py --checkpoint checkpoints/tissue_image.pt --task tissue_resection \
+        --arm right --point cut_target --episodes 8 --counters cuts tears connections
 """
 from __future__ import annotations
 
@@ -28,11 +34,27 @@ ARMS = {"left": (slice(0, 3), 6), "right": (slice(7, 10), 13)}  #: target positi
 CLOSED = 0.2  #: a jaw command below this counts as "close"
 
 
-def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool) -> dict:
-    env = make_env(task, observation=policy.observation, privileged=True, seed=seed)
+def estimate_dims(policy, arm: str) -> list[int] | None:
+    """The ``("vla_action", "object_estimate")`` dims ``arm``'s TCP targets are relative to, or
+    None where the policy does not predict in its estimated object frame."""
+    frame = policy.action_frame
+    if frame.reference != "estimate":
+        return None
+    pos = ARMS[arm][0]
+    dims = dict(zip(frame.action_dims.tolist(), frame.state_dims.tolist()))
+    return [dims[d] for d in range(pos.start, pos.stop)] if all(d in dims for d in range(pos.start, pos.stop)) else None
+
+
+def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool, counters=()) -> dict:
+    env = make_env(task, observation=policy.observation, privileged=True, seed=seed, image_size=tuple(policy.config.image_size))
     unnormalize = policy.unnormalizer(chunk_key=keys.SAMPLES)
     pos, jaw = ARMS[arm]
-    td, t, closes, rows, prev = env.reset(), 0, [], [], 1.0
+    reference = estimate_dims(policy, arm)
+    td, t, closes, rows, prev, estimate_mm = env.reset(), 0, [], [], 1.0, []
+    missing = [c for c in counters if c not in td[keys.PRIVILEGED].keys()]
+    if missing:
+        env.close()
+        raise KeyError(f"--counters {missing} are not privileged entries of {task}; choose from {sorted(td[keys.PRIVILEGED].keys())}.")
     stages = list(td[keys.SUCCESS].keys())
     success = False
     try:
@@ -40,7 +62,11 @@ def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose:
             obs = td.clone().unsqueeze(0)
             obs[keys.INSTRUCTION] = NonTensorStack(td[keys.INSTRUCTION])
             with torch.no_grad():
-                chunk = unnormalize(policy(obs))[keys.SAMPLES][0, 0]
+                out = policy(obs)
+                chunk = unnormalize(out)[keys.SAMPLES][0, 0]
+            if reference is not None and point in td[keys.PRIVILEGED].keys():
+                error = out[keys.OBJECT_ESTIMATE][0, reference].numpy() - td[keys.PRIVILEGED, point].numpy()
+                estimate_mm.append(np.round(error * 1e3, 1).tolist())
             for k in range(s):
                 priv = td[keys.PRIVILEGED]
                 if point not in priv.keys():
@@ -52,7 +78,7 @@ def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose:
                            jaw_command=round(float(action[jaw]), 2), jaw=round(float(priv[f"jaw_{arm}"].mean()), 2))
                 rows.append(row)
                 if float(action[jaw]) < CLOSED <= prev:
-                    closes.append((t, row["tcp_mm"]))
+                    closes.append((t, row["tcp_mm"], {c: float(priv[c].reshape(-1)[0]) for c in counters}))
                 prev = float(action[jaw])
                 if verbose:
                     print(f"  t={t:3d} k={k:2d} tcp-point={row['tcp_mm']} target-point={row['target_mm']} "
@@ -63,9 +89,11 @@ def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose:
                 success = bool(td[keys.SUCCESS, stages[-1]])
                 if success or bool(td[keys.DONE]):
                     break
+        final = {c: float(td[keys.PRIVILEGED, c].reshape(-1)[0]) for c in counters}
     finally:
         env.close()
-    return {"seed": seed, "success": success, "steps": t, "closes": closes, "trace": rows}
+    return {"seed": seed, "success": success, "steps": t, "closes": closes, "trace": rows, "estimate_mm": estimate_mm,
+            "final": final}
 
 
 def main(argv=None) -> dict:
@@ -79,6 +107,7 @@ def main(argv=None) -> dict:
     p.add_argument("--s", type=int, default=25, help="actions executed per chunk")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--verbose", action="store_true", help="print every step")
+    p.add_argument("--counters", nargs="*", default=(), help="privileged entries printed at each jaw closure (e.g. cuts tears connections)")
     args = p.parse_args(argv)
     for name in ("episodes", "s", "threads"):
         if getattr(args, name) < 1:
@@ -89,10 +118,14 @@ def main(argv=None) -> dict:
         p.error(f"--s must be in [1, {policy.config.horizon}] (the policy's horizon), got {args.s}")
     out = []
     for i in range(args.episodes):
-        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose)
-        closes = ", ".join(f"t={t} at {mm}" for t, mm in ep["closes"][:6]) or "none"
-        print(f"seed {ep['seed']}: {'success' if ep['success'] else 'FAIL'} after {ep['steps']} steps; "
-              f"jaw closes ({args.arm} TCP - {args.point}, mm): {closes}", flush=True)
+        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose, args.counters)
+        closes = ", ".join(f"t={t} at {np.round(mm, 1).tolist()}" + (f" {count}" if count else "")
+                           for t, mm, count in ep["closes"][:8]) or "none"
+        print(f"seed {ep['seed']}: {'success' if ep['success'] else 'FAIL'} after {ep['steps']} steps"
+              + (f" {ep['final']}" if ep["final"] else "") + f"; jaw closes ({args.arm} TCP - {args.point}, mm): {closes}", flush=True)
+        if ep["estimate_mm"]:
+            print(f"  its estimate of the {args.arm} arm's reference - {args.point} at the replans (mm): "
+                  f"{ep['estimate_mm'][:12]}", flush=True)
         out.append(ep)
     print(f"success {sum(e['success'] for e in out)}/{len(out)}")
     return {"episodes": out}

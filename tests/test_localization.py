@@ -221,3 +221,42 @@ def test_training_on_demonstrations_without_labels_says_so(labelled, tmp_path):
         Trainer(train_cfg(copy, tmp_path / "run"))
     # a policy without the head trains on them as before
     assert Trainer(train_cfg(copy, tmp_path / "plain", policy=TINY, steps=1)).run()["step"] == 1
+
+
+def test_a_carrier_head_reads_each_wrist_views_own_arm_only():
+    from tdhd_rl.envs.tasks.spec import arm_state_dims, carrier_state_dims
+    from tdhd_rl.train import resolve_localization_state
+
+    policy_cfg = {**LOCALIZE, "localization_dim": D, "localization_state": "carrier"}
+    resolve_localization_state(policy_cfg)
+    assert policy_cfg["localization_state_dims"] == [list(d) for d in carrier_state_dims(keys.CAMERAS)]
+    p = make_policy(policy_cfg, tokenizer=TOKENIZER, seed=0).eval()
+    head = p.encoder.localization_head
+    keypoints = torch.rand(5, len(keys.CAMERAS), 4, 2)
+    state = torch.randn(5, p.config.state_dim)
+    out = head(keypoints, state)
+    for moved, arm in ((arm_state_dims("right"), "right"), (arm_state_dims("left"), "left")):
+        other = state.clone()
+        other[:, list(moved)] += 5.0  # the other arm anywhere: the view its carrier places does not move
+        changed = (head(keypoints, other) - out).abs().amax(dim=(0, 2))
+        for v, cam in enumerate(keys.CAMERAS):
+            assert (changed[v] > 0) == (keys.CAMERA_ARM[cam] == arm), (cam, arm, changed)
+    # the whole-state head (the default) moves every view with either arm
+    full = make_policy({**LOCALIZE, "localization_dim": D}, tokenizer=TOKENIZER, seed=0).encoder.localization_head
+    moved = state.clone()
+    moved[:, list(arm_state_dims("right"))] += 5.0
+    assert bool(((full(keypoints, moved) - full(keypoints, state)).abs().amax(dim=(0, 2)) > 0).all())
+
+
+def test_localization_state_errors_name_the_value():
+    with pytest.raises(ValueError, match="localization_state must be 'all' or 'carrier', got 'arm'"):
+        PolicyConfig(**{**LOCALIZE, "localization_dim": D, "localization_state": "arm"})
+    with pytest.raises(ValueError, match="needs localization_state_dims, one tuple of state dims per camera"):
+        PolicyConfig(**{**LOCALIZE, "localization_dim": D, "localization_state": "carrier"})
+    with pytest.raises(ValueError, match=r"localization_state_dims \[99\] are outside the state's 28 dims"):
+        PolicyConfig(**{**LOCALIZE, "localization_dim": D, "localization_state": "carrier",
+                        "localization_state_dims": [[], [0], [99]]})
+    with pytest.raises(ValueError, match="only read with localization_state='carrier'"):
+        PolicyConfig(**{**LOCALIZE, "localization_dim": D, "localization_state_dims": [[], [0], [1]]})
+    with pytest.raises(ValueError, match="localization_state='carrier' is only read with localization_weight > 0"):
+        PolicyConfig(**{**TINY, "localization_state": "carrier"})

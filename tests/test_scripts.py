@@ -192,13 +192,19 @@ def test_rollout_trace_follows_the_arm_relative_to_the_point(tmp_path, capsys):
     cfg = {"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1, "heads": 2, "head_dim": 8,
            "observation": "state", "tracked_dim": 9}
     ckpt = save_policy(make_policy(cfg, tokenizer=InstructionTokenizer(instructions()), seed=0), tmp_path / "p.pt")
-    summary = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--verbose"])
+    summary = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--verbose",
+                           "--counters", "grasped"])
     ep = summary["episodes"][0]
     out = capsys.readouterr().out
     assert "tcp-point=" in out and "seed 1000: FAIL" in out
+    # the privileged counters at the episode's end (and at each closure), no estimate for a tracked-state policy
+    assert set(ep["final"]) == {"grasped"} and all(set(c) == {"grasped"} for _, _, c in ep["closes"])
+    assert ep["estimate_mm"] == [] and "its estimate" not in out
     assert ep["steps"] == len(ep["trace"]) and ep["trace"][0]["k"] == 0 and ep["trace"][4]["k"] == 0
     # the pick starts where the expert's reach left the jaws: above the grasp point, within a few mm
     assert 0 < ep["trace"][0]["tcp_mm"][2] < 10 and all(abs(v) < 3 for v in ep["trace"][0]["tcp_mm"][:2])
+    with pytest.raises(KeyError, match=r"--counters \['nothing'\] are not privileged entries of needle_pick"):
+        script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--counters", "nothing"])
     with pytest.raises(KeyError, match="--point 'nowhere' is not a privileged entry of needle_pick"):
         script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--point", "nowhere"])
 
@@ -292,3 +298,23 @@ def test_view_resolution_puts_the_precision_in_the_left_wrist_at_the_reach(tmp_p
     assert "reach/left_wrist" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         script.main(["--episodes", "0"])
+
+
+def test_rollout_trace_reports_the_estimate_of_the_arms_reference(tmp_path, capsys):
+    from tdhd_rl.envs.tasks import SUITES, instructions
+    from tdhd_rl.language import InstructionTokenizer
+    from tdhd_rl.modules import make_policy, save_policy
+    from tdhd_rl.testing import tiny_policy_config
+
+    script = load_script("rollout_trace")
+    pos = (0, 1, 2, 7, 8, 9)
+    cfg = {**tiny_policy_config(variant="pi0", image_size=[16, 16], stem_channels=[8, 16], num_steps=2),
+           "keypoints_per_view": 4, "localization_weight": 1.0, "localization_dim": 9, "delta_reference": "estimate",
+           "delta_action_dims": pos, "delta_state_dims": SUITES["needle"].object_frame_dims(pos)}
+    policy = make_policy(cfg, tokenizer=InstructionTokenizer(instructions()), seed=0)
+    assert script.estimate_dims(policy, "left") == [0, 1, 2] and script.estimate_dims(policy, "right") == [0, 1, 2]
+    ckpt = save_policy(policy, tmp_path / "p.pt")
+    ep = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "8"])["episodes"][0]
+    # one estimate (x, y, z of the midpoint estimate minus the grasp point, mm) per replan
+    assert len(ep["estimate_mm"]) == -(-ep["steps"] // 8) and all(len(e) == 3 for e in ep["estimate_mm"])
+    assert "its estimate of the left arm's reference - left_grasp_point" in capsys.readouterr().out
