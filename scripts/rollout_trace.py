@@ -8,15 +8,17 @@ episode: success, steps, and the steps where the jaw command crossed to closed (
 was then, and the privileged ``--counters`` then, e.g. the tissue's ``cuts tears connections``).
 A policy in the estimated object frame (``delta_reference="estimate"``) also reports, at each
 replan, how far its own estimate of the arm's reference (the point its chunk is relative to) is
-from ``--point``: perception's share of where the arm goes. docs/results.md reads the needle
-pick, the tissue reach and resection this way.
+from ``--point``: perception's share of where the arm goes; ``--oracle-estimate`` gives it the
+simulator's noise-free object labels instead (``Suite.tracked_truth``, what its head was trained
+to predict): what the policy's actions do with a perfect estimate. docs/results.md reads the
+needle pick, the tissue reach and resection this way.
 
     python scripts/rollout_trace.py --checkpoint checkpoints/needle_state.pt --task needle_pick \\
         --arm left --point left_grasp_point --episodes 4 --verbose
     python scripts/rollout_trace.py --checkpoint checkpoints/tissue_state.pt --task tissue_resection \\
         --arm right --point cut_target --episodes 4
-    python scripts/rollout_trace.py --checkpoint checkpoints/tissue_image.pt --task tissue_resection \
-        --arm right --point cut_target --episodes 8 --counters cuts tears connections
+    python scripts/rollout_trace.py --checkpoint checkpoints/tissue_image.pt --task tissue_resection \\
+        --arm right --point cut_target --episodes 8 --counters cuts tears connections [--oracle-estimate]
 """
 from __future__ import annotations
 
@@ -45,8 +47,23 @@ def estimate_dims(policy, arm: str) -> list[int] | None:
     return [dims[d] for d in range(pos.start, pos.stop)] if all(d in dims for d in range(pos.start, pos.stop)) else None
 
 
-def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool, counters=()) -> dict:
+def oracle_estimate(policy, env) -> None:
+    """Replace ``policy``'s object estimate (the localization head's, the frame its chunk is
+    relative to and its estimate token) with ``env``'s noise-free object labels at each call."""
+    normalizer = policy.encoder.localization_head.normalizer
+
+    def truth(points, norm_state):
+        labels = torch.as_tensor(env.suite.tracked_truth(env.scene), dtype=torch.float32)
+        return normalizer.normalize(labels).expand(points.shape[0], -1)
+
+    policy.encoder.object_estimate = truth
+
+
+def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool, counters=(), oracle: bool = False) -> dict:
     env = make_env(task, observation=policy.observation, privileged=True, seed=seed, image_size=tuple(policy.config.image_size))
+    policy.sampler.generator.manual_seed(seed)  # its noise: an episode is the same whichever episodes ran before it
+    if oracle:
+        oracle_estimate(policy, env)
     unnormalize = policy.unnormalizer(chunk_key=keys.SAMPLES)
     pos, jaw = ARMS[arm]
     reference = estimate_dims(policy, arm)
@@ -108,17 +125,21 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--verbose", action="store_true", help="print every step")
     p.add_argument("--counters", nargs="*", default=(), help="privileged entries printed at each jaw closure (e.g. cuts tears connections)")
+    p.add_argument("--oracle-estimate", action="store_true",
+                   help="a policy in the estimated object frame: the simulator's object labels in place of its head's estimate")
     args = p.parse_args(argv)
     for name in ("episodes", "s", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be at least 1, got {getattr(args, name)}")
     torch.set_num_threads(args.threads)
     policy = load_policy(args.checkpoint).eval()
+    if args.oracle_estimate and policy.config.delta_reference != "estimate":
+        p.error(f"--oracle-estimate: {args.checkpoint} predicts in the {policy.config.delta_reference!r} frame, not the estimated one")
     if not 1 <= args.s <= policy.config.horizon:
         p.error(f"--s must be in [1, {policy.config.horizon}] (the policy's horizon), got {args.s}")
     out = []
     for i in range(args.episodes):
-        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose, args.counters)
+        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose, args.counters, args.oracle_estimate)
         closes = ", ".join(f"t={t} at {np.round(mm, 1).tolist()}" + (f" {count}" if count else "")
                            for t, mm, count in ep["closes"][:8]) or "none"
         print(f"seed {ep['seed']}: {'success' if ep['success'] else 'FAIL'} after {ep['steps']} steps"

@@ -27,7 +27,6 @@ __all__ = [
     "ACTION",
     "ACTION_IS_PAD",
     "CAMERAS",
-    "CAMERA_ARM",
     "CHUNK",
     "CLEAN_ESTIMATES",
     "DENOISING_SPREAD",
@@ -120,8 +119,6 @@ EXTERIOR = "exterior"  #: exterior RGB-D camera (RGB under IMAGE, depth under DE
 LEFT_WRIST = "left_wrist"  #: left wrist RGB camera
 RIGHT_WRIST = "right_wrist"  #: right wrist RGB camera
 CAMERAS = (EXTERIOR, LEFT_WRIST, RIGHT_WRIST)
-#: the arm that carries each camera (None: mounted in the scene)
-CAMERA_ARM = {EXTERIOR: None, LEFT_WRIST: "left", RIGHT_WRIST: "right"}
 DEPTH = (OBSERVATION_KEY, "depth")  #: float32 1 x H x W depth maps in metres, per camera
 JOINT_POS = (OBSERVATION_KEY, "joint_pos")  #: [12] joint positions, left arm then right arm
 TCP_POSE = (OBSERVATION_KEY, "tcp_pose")  #: [12] per arm position (3) + rotation vector (3)

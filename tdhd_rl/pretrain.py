@@ -43,7 +43,7 @@ from tdhd_rl.modules import PolicyConfig, compute_stats
 from tdhd_rl.modules.localization import LocalizationHead, localization_errors, localization_loss, save_stem
 from tdhd_rl.modules.normalization import Normalizer
 from tdhd_rl.modules.prefix_encoder import ConvStem
-from tdhd_rl.train import random_shift, resolve_localization_state
+from tdhd_rl.train import random_shift
 
 log = logging.getLogger(__name__)
 CHECKPOINT = "pretrain_checkpoint.pt"
@@ -65,7 +65,6 @@ def validate(cfg) -> dict:
     if not float(policy.get("localization_weight") or 0) > 0:
         raise ValueError(f"pretrain trains the conv stem's keypoints and the localization head; the policy group has "
                          f"localization_weight={policy.get('localization_weight')!r}: use one with a head (policy=pi0_localize).")
-    resolve_localization_state(policy)
     cfg["policy"] = policy
     cfg["image_size"] = [int(v) for v in policy.get("image_size", (64, 64))]
     if cfg["takeover"]["checkpoint"] is not None:
@@ -170,8 +169,9 @@ class Pretrainer:
         self.config = config = PolicyConfig(**{**cfg["policy"], "localization_dim": int(labels.shape[-1])})
         torch.manual_seed(cfg["seed"])
         self.stem = ConvStem.from_config(config)
-        self.head = LocalizationHead.from_config(config, Normalizer(config.localization_dim, config.normalization,
-                                                                    compute_stats(labels.float())))
+        self.head = LocalizationHead(len(config.cameras), config.keypoints_per_view, config.state_dim, config.localization_dim,
+                                     config.localization_hidden, Normalizer(config.localization_dim, config.normalization,
+                                                                            compute_stats(labels.float())))
         self.state_norm = Normalizer(config.state_dim, config.normalization, compute_stats(self.train_set.get(keys.STATE).float()))
         # the stem's token projections are not trained here (the policy trains them)
         self.params = [p for name, p in self.stem.named_parameters() if not name.startswith(("proj.", "kp_proj.", "kp_embed"))]

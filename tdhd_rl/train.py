@@ -71,15 +71,6 @@ def _save_atomic(obj, path: Path) -> None:
         torch.save(obj, tmp)
 
 
-def resolve_localization_state(policy_cfg: dict) -> None:
-    """``localization_state="carrier"`` with no ``localization_state_dims``: each camera's
-    carrier arm's state dims (:func:`~tdhd_rl.envs.tasks.spec.carrier_state_dims`), in place."""
-    from tdhd_rl.envs.tasks.spec import carrier_state_dims
-
-    if policy_cfg.get("localization_state", "all") == "carrier" and not policy_cfg.get("localization_state_dims"):
-        policy_cfg["localization_state_dims"] = [list(d) for d in carrier_state_dims(policy_cfg.get("cameras") or keys.CAMERAS)]
-
-
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
     """Random-shift augmentation of uint8 images ``[B, C, H, W]``: pad every side by ``pad``
     pixels (edge replicated) and crop back at a random offset per image (DrQ; the random crop
@@ -237,7 +228,6 @@ class Trainer:
             raise ValueError(f"policy.localization_dim={given} but the labels in {self.cfg['data_dir']} have {label_dim} dims: "
                              f"leave policy.localization_dim null (it is taken from the dataset).")
         policy_cfg["localization_dim"] = label_dim
-        resolve_localization_state(policy_cfg)
 
     def _localization_frames(self, config: PolicyConfig):
         """``localization_frames``' train and val frames (python -m tdhd_rl.pretrain's shards), or

@@ -181,19 +181,3 @@ def test_the_other_object_frame_points_are_measured_per_view(tmp_path):
         assert metrics[f"val_localization_mm/cut_target/{cam}"] == pytest.approx(expected)
         assert metrics[f"val_localization_mm/cut_target/tissue_lift/{cam}"] == pytest.approx(expected)
         assert metrics[f"val_localization_mm/{cam}"] != metrics[f"val_localization_mm/cut_target/{cam}"]
-
-
-def test_a_carrier_stem_starts_a_carrier_policy_and_no_other(demos, tmp_path):
-    from tdhd_rl.envs.tasks.spec import carrier_state_dims
-
-    carrier = {**LOCALIZE, "localization_state": "carrier"}
-    trainer = Pretrainer(pretrain_cfg(tmp_path, policy=carrier, steps=2, eval_every=2))
-    trainer.run()
-    assert trainer.config.localization_state_dims == carrier_state_dims(keys.CAMERAS)
-    stem = str(tmp_path / "run" / STEM)
-    run = Trainer(train_cfg(demos, tmp_path / "p", init_stem=stem, policy=carrier))
-    assert run.policy.config.localization_state_dims == carrier_state_dims(keys.CAMERAS)
-    for name, value in trainer.head.state_dict().items():
-        torch.testing.assert_close(run.policy.encoder.localization_head.state_dict()[name], value)
-    with pytest.raises(ValueError, match=r"another policy config.*localization_state"):
-        Trainer(train_cfg(demos, tmp_path / "q", init_stem=stem))

@@ -75,6 +75,34 @@ def test_open_loop_error_measures_a_checkpoint(tmp_path, capsys, tiny_policy_con
     for phase, vec in summary["k0_signed_bias_median_mm"].items():
         assert len(vec) == 3 and "policy - expert (x, y, z)" in out
         assert np.linalg.norm(vec) > 0
+    # the jaw's switches per chunk: the policy's (an untrained one flickers) and the expert's over the same steps
+    assert set(summary["jaw_switches_per_chunk"]) == {"policy", "expert"} and "jaw switches" in out
+    assert script.jaw_switches(np.array([[0.0, 0.55, 0.55, 0.0, 0.0], [0.55, 0.5, 0.4, 0.3, 0.2]])).tolist() == [2, 1]
+    # the other arm, on the frames of one stage (needle_reach has one: the whole episode)
+    args = ["--checkpoint", str(ckpt), "--data-dir", str(tmp_path / "data"), "--split", "train", "--episodes", "1",
+            "--every", "3", "--samples", "1", "--threads", "1"]
+    assert script.main(args)["per_k_median_mm"] == summary["per_k_median_mm"]  # the noise is seeded: a rerun is the same
+    right = script.main(args + ["--arm", "right", "--stage", "reach"])
+    assert "stage reach (right TCP target, mm)" in capsys.readouterr().out
+    assert right["arm"] == "right" and right["per_k_median_mm"][0] != summary["per_k_median_mm"][0]
+    with pytest.raises(SystemExit):
+        script.main(args + ["--stage", "resection"])
+    assert "--stage 'resection' is not a stage of --task needle_reach (['reach'])" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script.main(args + ["--oracle-estimate"])
+    assert "predicts in the 'state' frame, not the estimated one" in capsys.readouterr().err
+    # a policy in the estimated object frame, given the frames' recorded labels instead of its head's estimate
+    from tdhd_rl.envs.tasks import SUITES
+
+    pos = (0, 1, 2, 7, 8, 9)
+    estimate = save_policy(make_policy({**tiny, "keypoints_per_view": 4, "localization_weight": 1.0, "localization_dim": 9,
+                                        "delta_reference": "estimate", "delta_action_dims": pos,
+                                        "delta_state_dims": SUITES["needle"].object_frame_dims(pos)},
+                                       tokenizer=TOKENIZER, seed=0), tmp_path / "estimate.pt")
+    args[1] = str(estimate)
+    own, oracle = script.main(args), script.main(args + ["--oracle-estimate"])
+    assert not own["oracle_estimate"] and oracle["oracle_estimate"] and "the recorded labels as its estimate" in capsys.readouterr().out
+    assert oracle["per_k_median_mm"][0] != own["per_k_median_mm"][0]  # (an untrained head's estimate is not the labels)
 
 
 def test_reach_approach_reports_the_closest_approach(tmp_path, capsys):
@@ -203,6 +231,11 @@ def test_rollout_trace_follows_the_arm_relative_to_the_point(tmp_path, capsys):
     assert ep["steps"] == len(ep["trace"]) and ep["trace"][0]["k"] == 0 and ep["trace"][4]["k"] == 0
     # the pick starts where the expert's reach left the jaws: above the grasp point, within a few mm
     assert 0 < ep["trace"][0]["tcp_mm"][2] < 10 and all(abs(v) < 3 for v in ep["trace"][0]["tcp_mm"][:2])
+    # the policy's noise is seeded with the episode's seed: an episode is the same whichever episodes ran before it
+    second = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "2", "--s", "4"])["episodes"][1]
+    alone = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4",
+                         "--seed", "1001"])["episodes"][0]
+    assert second["seed"] == alone["seed"] == 1001 and second["trace"] == alone["trace"]
     with pytest.raises(KeyError, match=r"--counters \['nothing'\] are not privileged entries of needle_pick"):
         script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "4", "--counters", "nothing"])
     with pytest.raises(KeyError, match="--point 'nowhere' is not a privileged entry of needle_pick"):
@@ -318,3 +351,15 @@ def test_rollout_trace_reports_the_estimate_of_the_arms_reference(tmp_path, caps
     # one estimate (x, y, z of the midpoint estimate minus the grasp point, mm) per replan
     assert len(ep["estimate_mm"]) == -(-ep["steps"] // 8) and all(len(e) == 3 for e in ep["estimate_mm"])
     assert "its estimate of the left arm's reference - left_grasp_point" in capsys.readouterr().out
+    # the simulator's labels in place of the head's estimate: the reference is the midpoint itself
+    oracle = script.main(["--checkpoint", str(ckpt), "--task", "needle_pick", "--episodes", "1", "--s", "8",
+                          "--point", "midpoint", "--oracle-estimate"])["episodes"][0]
+    assert np.abs(np.array(oracle["estimate_mm"])).max() < 0.01
+    assert np.abs(np.array(ep["estimate_mm"])).max() > 1  # (an untrained head's estimate is far off)
+    state_ckpt = tmp_path / "state.pt"
+    save_policy(make_policy({"horizon": 8, "num_steps": 2, "width": 32, "expert_width": 16, "depth": 1, "heads": 2, "head_dim": 8,
+                             "observation": "state", "tracked_dim": 9}, tokenizer=InstructionTokenizer(instructions()), seed=0),
+                state_ckpt)
+    with pytest.raises(SystemExit):
+        script.main(["--checkpoint", str(state_ckpt), "--task", "needle_pick", "--oracle-estimate"])
+    assert "predicts in the 'state' frame, not the estimated one" in capsys.readouterr().err

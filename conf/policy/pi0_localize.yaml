@@ -12,5 +12,3 @@ stem_strides: []            # each stem conv's stride ([] : all 2, keypoints off
 localization_weight: 1.0    # weight of the localization loss next to the flow-matching loss
 localization_dim: null      # D of /labels/objects (taken from the dataset)
 localization_hidden: 128
-localization_state: all     # the proprioception each view's head reads: all of it, or carrier (a wrist view its own arm's; docs/policy.md)
-localization_state_dims: [] # carrier: filled from the cameras' arms by train / pretrain

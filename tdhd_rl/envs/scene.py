@@ -24,7 +24,6 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
-from tdhd_rl import keys
 from tdhd_rl.envs.geometry import convex_hull_contains, limit_rotation, quat_to_matrix, tool_quat
 from tdhd_rl.envs.platform import ARMS, HOME_TCP, JAW_LIMIT, SceneConfig, tool_axis, tool_orientation
 
@@ -415,7 +414,7 @@ class PlatformScene:
                 eye = eye + self._jitter_rng.normal(0.0, self.camera_jitter, 3)
             view = c.computeViewMatrix((eye * S).tolist(), (np.array(cfg.exterior_target) * S).tolist(), [0, 0, 1])
         else:
-            arm = self.arms[keys.CAMERA_ARM[camera]]
+            arm = self.arms["left" if camera == "left_wrist" else "right"]
             st = c.getLinkState(arm["body"], arm["camera"], computeForwardKinematics=True)
             pos, quat = np.array(st[4]), np.array(st[5])
             m = quat_to_matrix(quat)

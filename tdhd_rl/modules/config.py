@@ -130,22 +130,10 @@ class PolicyConfig:
     #: D of ``("labels", "objects")`` (python -m tdhd_rl.train takes it from the dataset when None)
     localization_dim: int | None = None
     localization_hidden: int = 128  #: hidden width of the head's per-view MLP
-    #: what proprioception each view's head MLP reads: ``"all"`` (the whole state) or
-    #: ``"carrier"`` (a wrist view its own arm's state, which places the camera; a view mounted
-    #: in the scene none), so no view's estimate can follow the other arm's pose: in the
-    #: tissue's resection the scissors sit at the cut target in every demonstration frame, and a
-    #: head reading their pose estimates the cut target where the scissors are, closed loop
-    #: (docs/policy.md, "Localization supervision")
-    localization_state: str = "all"
-    #: with ``"carrier"``: per camera (in :attr:`cameras`' order) the state dims its MLP reads;
-    #: ``python -m tdhd_rl.train`` / ``pretrain`` fill them from the cameras' carriers
-    #: (:func:`~tdhd_rl.envs.tasks.spec.carrier_state_dims`) when empty
-    localization_state_dims: tuple[tuple[int, ...], ...] = ()
     extra: dict = field(default_factory=dict)  #: free-form notes saved with the checkpoint
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
-        self.localization_state_dims = tuple(tuple(int(d) for d in view) for view in self.localization_state_dims)
         self.image_size = tuple(int(v) for v in self.image_size)
         self.stem_channels = tuple(int(v) for v in self.stem_channels)
         # empty: every conv at stride 2 (the field's default, and what files without it meant)
@@ -234,9 +222,8 @@ class PolicyConfig:
             raise ValueError(f"localization_weight must be a finite number >= 0, got {weight!r}.")
         self.localization_weight = float(weight)
         if not self.localization:
-            for name, default in (("localization_dim", None), ("localization_state", "all"), ("localization_state_dims", ())):
-                if getattr(self, name) != default:
-                    raise ValueError(f"{name}={getattr(self, name)!r} is only read with localization_weight > 0.")
+            if self.localization_dim is not None:
+                raise ValueError(f"localization_dim={self.localization_dim!r} is only read with localization_weight > 0.")
             return
         if not self.reads_image or self.keypoints_per_view < 1:
             raise ValueError(
@@ -249,19 +236,6 @@ class PolicyConfig:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"localization_weight > 0 needs {name}, a positive integer (python -m tdhd_rl.train "
                                  f"takes localization_dim from the dataset's {keys.OBJECT_LABELS}), got {value!r}.")
-        dims = self.localization_state_dims
-        if self.localization_state == "all":
-            if dims:
-                raise ValueError(f"localization_state_dims={[list(d) for d in dims]} are only read with localization_state='carrier'.")
-        elif self.localization_state == "carrier":
-            if len(dims) != len(self.cameras):
-                raise ValueError(f"localization_state='carrier' needs localization_state_dims, one tuple of state dims per camera "
-                                 f"{list(self.cameras)} (python -m tdhd_rl.train / pretrain fill them), got {[list(d) for d in dims]}.")
-            bad = [d for view in dims for d in view if not 0 <= d < self.state_dim]
-            if bad:
-                raise ValueError(f"localization_state_dims {bad} are outside the state's {self.state_dim} dims.")
-        else:
-            raise ValueError(f"localization_state must be 'all' or 'carrier', got {self.localization_state!r}.")
 
     def _check_estimate(self) -> None:
         self.estimate_cameras = tuple(self.estimate_cameras)

@@ -29,46 +29,29 @@ __all__ = ["STEM_FIELDS", "LocalizationHead", "load_stem", "localization_errors"
 
 #: the policy config fields a pretrained stem and head depend on (their shapes and inputs)
 STEM_FIELDS = ("stem_channels", "stem_strides", "width", "tokens_per_view", "keypoints_per_view", "cameras", "image_size", "state_dim",
-               "localization_dim", "localization_hidden", "localization_state", "localization_state_dims")
+               "localization_dim", "localization_hidden")
 
 
 class LocalizationHead(nn.Module):
     """``keypoints [N, V, K, 2]`` and ``norm_state [N, S]`` -> ``[N, V, D]``: each view's
-    estimate of the normalized object labels (``normalizer`` holds the labels' statistics).
+    estimate of the normalized object labels (``normalizer`` holds the labels' statistics)."""
 
-    ``state_dims`` (one tuple per view, or None: every view reads all ``state_dim`` dims): the
-    proprioception dims each view's MLP reads (``PolicyConfig.localization_state_dims``)."""
-
-    def __init__(self, views: int, keypoints: int, state_dim: int, out_dim: int, hidden: int, normalizer: Normalizer,
-                 state_dims=None):
+    def __init__(self, views: int, keypoints: int, state_dim: int, out_dim: int, hidden: int, normalizer: Normalizer):
         super().__init__()
         self.views, self.keypoints, self.out_dim = views, keypoints, out_dim
         self.normalizer = normalizer
-        if state_dims is not None and len(state_dims) != views:
-            raise ValueError(f"LocalizationHead: state_dims has {len(state_dims)} entries for {views} views.")
-        #: per view, the state dims its MLP reads (None: all of them)
-        self.state_dims = None if state_dims is None else [list(d) for d in state_dims]
-        widths = [state_dim] * views if state_dims is None else [len(d) for d in state_dims]
         self.mlps = nn.ModuleList(
-            nn.Sequential(nn.Linear(2 * keypoints + width, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+            nn.Sequential(nn.Linear(2 * keypoints + state_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
                           nn.Linear(hidden, out_dim))
-            for width in widths
+            for _ in range(views)
         )
 
     def forward(self, keypoints: torch.Tensor, norm_state: torch.Tensor) -> torch.Tensor:
         if keypoints.shape[1:] != (self.views, self.keypoints, 2):
             raise ValueError(f"LocalizationHead: expected keypoints [N, {self.views}, {self.keypoints}, 2], got {tuple(keypoints.shape)}.")
-        states = [norm_state if self.state_dims is None else norm_state[:, dims] for dims in (self.state_dims or [None] * self.views)]
         return torch.stack(
-            [mlp(torch.cat([keypoints[:, v].flatten(1), states[v]], dim=-1)) for v, mlp in enumerate(self.mlps)], dim=1
+            [mlp(torch.cat([keypoints[:, v].flatten(1), norm_state], dim=-1)) for v, mlp in enumerate(self.mlps)], dim=1
         )
-
-    @classmethod
-    def from_config(cls, config, normalizer: Normalizer) -> "LocalizationHead":
-        """The head of a :class:`~tdhd_rl.modules.config.PolicyConfig` (its cameras, keypoints,
-        labels and ``localization_state_dims``)."""
-        return cls(len(config.cameras), config.keypoints_per_view, config.state_dim, config.localization_dim,
-                   config.localization_hidden, normalizer, config.localization_state_dims or None)
 
 
 def localization_loss(head: LocalizationHead, prediction: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -120,10 +103,8 @@ def load_stem(encoder: nn.Module, path) -> dict:
         raise ValueError(f"init_stem={path} holds a stem and a localization head; the policy has no localization head "
                          f"(localization_weight = 0): use a policy group with one (policy=pi0_localize).")
     mine = encoder.config.to_dict()
-    # a file that predates stem_strides had every conv at stride 2; one that predates
-    # localization_state had every view's head read the whole state
-    theirs = {"stem_strides": [2] * len(blob["config"]["stem_channels"]), "localization_state": "all",
-              "localization_state_dims": [], **blob["config"]}
+    # a file that predates stem_strides had every conv at stride 2
+    theirs = {"stem_strides": [2] * len(blob["config"]["stem_channels"]), **blob["config"]}
     differ = {k: (mine[k], v) for k, v in theirs.items() if _plain(mine[k]) != _plain(v)}
     if differ:
         raise ValueError(f"init_stem={path} was pretrained for another policy config; (this run, the stem file): {differ}. "
@@ -134,4 +115,4 @@ def load_stem(encoder: nn.Module, path) -> dict:
 
 
 def _plain(value):
-    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+    return list(value) if isinstance(value, (list, tuple)) else value

@@ -215,7 +215,8 @@ class PrefixEncoder(TensorDictModuleBase):
             if label_normalizer.mean.shape != (cfg.localization_dim,):
                 raise ValueError(f"label_normalizer has {label_normalizer.mean.shape[0]} dims, localization_dim is {cfg.localization_dim}.")
             #: training only (docs/policy.md, "Localization supervision"): FlowMatchingLoss calls it
-            self.localization_head = LocalizationHead.from_config(cfg, label_normalizer)
+            self.localization_head = LocalizationHead(len(cfg.cameras), cfg.keypoints_per_view, cfg.state_dim,
+                                                      cfg.localization_dim, cfg.localization_hidden, label_normalizer)
         elif label_normalizer is not None:
             raise ValueError("label_normalizer given but the config has no localization head (localization_weight = 0).")
         else:

@@ -22,8 +22,7 @@ from tdhd_rl import keys
 from tdhd_rl.observation import mode_parts
 from tdhd_rl.envs.platform import ARMS, JAW_LIMIT, SceneConfig
 
-__all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "arm_state_dims", "carrier_state_dims",
-           "layout_start", "task_specs", "tcp_position_dims"]
+__all__ = ["ACTION_LAYOUT", "REACH_TOLERANCE", "SAFETY_FLAGS", "STATE_LAYOUT", "TaskSpec", "layout_start", "task_specs", "tcp_position_dims"]
 
 REACH_TOLERANCE = 0.005  #: [m] TCP to the target point (needle midpoint, lesion point) of a reach
 
@@ -65,36 +64,6 @@ def tcp_position_dims(side: str) -> tuple[int, int, int]:
         raise ValueError(f"side must be 'left' or 'right', got {side!r}.")
     first = layout_start(STATE_LAYOUT, keys.TCP_POSE) + 6 * ("left", "right").index(side)
     return (first, first + 1, first + 2)
-def arm_state_dims(side: str) -> tuple[int, ...]:
-    """The ``("observation", "state")`` dims that belong to ``side``'s arm: its joint positions
-    (6), TCP pose (6) and instrument readings (2), in :data:`STATE_LAYOUT`'s order.
-
-    >>> arm_state_dims("left")
-    (0, 1, 2, 3, 4, 5, 12, 13, 14, 15, 16, 17, 24, 25)
-    """
-    if side not in ("left", "right"):
-        raise ValueError(f"side must be 'left' or 'right', got {side!r}.")
-    arm = ("left", "right").index(side)
-    dims = []
-    for entry, per_arm in ((keys.JOINT_POS, 6), (keys.TCP_POSE, 6), (keys.INSTRUMENT, 2)):
-        first = layout_start(STATE_LAYOUT, entry) + per_arm * arm
-        dims.extend(range(first, first + per_arm))
-    return tuple(dims)
-
-
-def carrier_state_dims(cameras) -> tuple[tuple[int, ...], ...]:
-    """Per camera, the state dims of the arm that carries it (:data:`keys.CAMERA_ARM`; none for a
-    camera mounted in the scene): what places that view (``PolicyConfig.localization_state="carrier"``).
-
-    >>> [len(d) for d in carrier_state_dims(keys.CAMERAS)]
-    [0, 14, 14]
-    """
-    unknown = [c for c in cameras if c not in keys.CAMERA_ARM]
-    if unknown:
-        raise ValueError(f"cameras {unknown} are not among {list(keys.CAMERA_ARM)}.")
-    return tuple(() if keys.CAMERA_ARM[c] is None else arm_state_dims(keys.CAMERA_ARM[c]) for c in cameras)
-
-
 #: the clamps of the safety layer, reported at ("safety", <flag>)
 SAFETY_FLAGS = ("workspace", "velocity", "jaw")
 
