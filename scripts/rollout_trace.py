@@ -5,7 +5,9 @@ the checkpoint's observation mode, and prints per step: the arm's measured TCP m
 (privileged ``--point``, e.g. the needle grasp point or the next connection to cut), the
 commanded target minus the point, the jaw command and the measured jaw opening, in mm. Per
 episode: success, steps, and the steps where the jaw command crossed to closed (where the arm
-was then, and the privileged ``--counters`` then, e.g. the tissue's ``cuts tears connections``).
+was then, and the privileged ``--counters`` then, e.g. the tissue's ``cuts tears connections``),
+and for how many steps each closing command was held before the command reopened (a rate-
+limited jaw needs several to finish a closure).
 A policy in the estimated object frame (``delta_reference="estimate"``) also reports, at each
 replan, how far its own estimate of the arm's reference (the point its chunk is relative to) is
 from ``--point``: perception's share of where the arm goes; ``--oracle-estimate`` gives it the
@@ -110,7 +112,23 @@ def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose:
     finally:
         env.close()
     return {"seed": seed, "success": success, "steps": t, "closes": closes, "trace": rows, "estimate_mm": estimate_mm,
-            "final": final}
+            "final": final, "closed_for": closed_runs([r["jaw_command"] for r in rows])}
+
+
+def closed_runs(commands) -> list[int]:
+    """The lengths of the runs of consecutive jaw commands below :data:`CLOSED`.
+
+    >>> closed_runs([0.5, 0.0, 0.1, 0.5, 0.0, 0.5, 0.0])
+    [2, 1, 1]
+    """
+    runs, n = [], 0
+    for c in commands:
+        if c < CLOSED:
+            n += 1
+        elif n:
+            runs.append(n)
+            n = 0
+    return runs + ([n] if n else [])
 
 
 def main(argv=None) -> dict:
@@ -144,11 +162,16 @@ def main(argv=None) -> dict:
                            for t, mm, count in ep["closes"][:8]) or "none"
         print(f"seed {ep['seed']}: {'success' if ep['success'] else 'FAIL'} after {ep['steps']} steps"
               + (f" {ep['final']}" if ep["final"] else "") + f"; jaw closes ({args.arm} TCP - {args.point}, mm): {closes}", flush=True)
+        if ep["closed_for"]:
+            print(f"  the closing commands held for (steps): {ep['closed_for'][:12]}", flush=True)
         if ep["estimate_mm"]:
             print(f"  its estimate of the {args.arm} arm's reference - {args.point} at the replans (mm): "
                   f"{ep['estimate_mm'][:12]}", flush=True)
         out.append(ep)
     print(f"success {sum(e['success'] for e in out)}/{len(out)}")
+    runs = [n for e in out for n in e["closed_for"]]
+    if runs:
+        print(f"closing commands: {len(runs)}, held a median {np.median(runs):.0f} steps, {np.mean(np.array(runs) == 1):.0%} of them one step only")
     return {"episodes": out}
 
 

@@ -228,6 +228,8 @@ def test_rollout_trace_follows_the_arm_relative_to_the_point(tmp_path, capsys):
     # the privileged counters at the episode's end (and at each closure), no estimate for a tracked-state policy
     assert set(ep["final"]) == {"grasped"} and all(set(c) == {"grasped"} for _, _, c in ep["closes"])
     assert ep["estimate_mm"] == [] and "its estimate" not in out
+    assert sum(ep["closed_for"]) == sum(r["jaw_command"] < script.CLOSED for r in ep["trace"])
+    assert script.closed_runs([0.5, 0.0, 0.1, 0.5, 0.0, 0.5, 0.0]) == [2, 1, 1]
     assert ep["steps"] == len(ep["trace"]) and ep["trace"][0]["k"] == 0 and ep["trace"][4]["k"] == 0
     # the pick starts where the expert's reach left the jaws: above the grasp point, within a few mm
     assert 0 < ep["trace"][0]["tcp_mm"][2] < 10 and all(abs(v) < 3 for v in ep["trace"][0]["tcp_mm"][:2])
