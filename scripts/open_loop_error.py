@@ -5,7 +5,7 @@ chunks (independent noises) and compare the ``--arm``'s TCP target (left by defa
 step k with the expert's action k steps later, in mm; ``--stage`` keeps only the frames of one
 stage of a whole-suite episode (e.g. the tissue's resection, where the right arm cuts), the
 phases and end points then being that stage's. And the arm's jaw: how often a chunk's jaw
-command switches between closed and open (crosses the middle of ``JAW_CLOSED`` and ``JAW_OPEN``)
+command switches between closed and open (crosses ``JAW_MIDDLE``)
 over the steps the expert's actions cover, against the expert's own switches over the same
 steps: a chunk that flickers between the two never lets the jaws finish a closure.
 ``--oracle-estimate`` (a policy in the estimated object frame) gives the policy the frame's
@@ -38,12 +38,11 @@ from tdhd_rl._io import write_text_atomic
 from tdhd_rl.data.dataset import episode_files
 from tdhd_rl.data.hdf5 import read_episode
 from tdhd_rl.envs import TASKS
-from tdhd_rl.envs.tasks.motion import JAW_CLOSED, JAW_OPEN
+from tdhd_rl.envs.tasks.motion import JAW_MIDDLE
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, layout_start
 from tdhd_rl.modules import load_policy
 
 STEPS = (0, 5, 15, 30)  #: chunk steps k reported
-JAW_MIDDLE = (JAW_CLOSED + JAW_OPEN) / 2  #: a jaw command crossing it switches between closed and open
 
 
 def jaw_switches(jaw: np.ndarray) -> np.ndarray:

@@ -17,10 +17,11 @@ import numpy as np
 from tdhd_rl.envs.geometry import quat_rotate, tool_rotvec
 from tdhd_rl.envs.platform import tool_orientation
 
-__all__ = ["GRASP_HEIGHT", "JAW_CLOSED", "JAW_OPEN", "MAX_SPEED", "action", "approach", "hold", "jaw_quat", "toward"]
+__all__ = ["GRASP_HEIGHT", "JAW_CLOSED", "JAW_MIDDLE", "JAW_OPEN", "MAX_SPEED", "action", "approach", "hold", "jaw_quat", "toward"]
 
 JAW_OPEN = 0.55
 JAW_CLOSED = 0.0
+JAW_MIDDLE = (JAW_CLOSED + JAW_OPEN) / 2  #: a jaw command below it closes, above it opens
 #: TCP height above the wire centre when grasping [m]: the jaw tips stay clear of the pad
 GRASP_HEIGHT = 0.0035
 _DT = 1.0 / 30.0
