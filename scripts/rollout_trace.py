@@ -32,13 +32,13 @@ from tensordict import NonTensorStack
 
 from tdhd_rl import keys
 from tdhd_rl.envs import make_env
+from tdhd_rl.envs.tasks.motion import JAW_MIDDLE as CLOSED  # a jaw command below it counts as "close"
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, layout_start
 from tdhd_rl.modules import load_policy
 
 #: target position dims and jaw dim of each arm
 ARMS = {arm: (slice(layout_start(ACTION_LAYOUT, f"{arm}_pos"), layout_start(ACTION_LAYOUT, f"{arm}_pos") + 3),
               layout_start(ACTION_LAYOUT, f"{arm}_jaw")) for arm in ("left", "right")}
-CLOSED = 0.2  #: a jaw command below this counts as "close"
 
 
 def estimate_dims(policy, arm: str) -> list[int] | None:
