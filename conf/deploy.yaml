@@ -12,6 +12,7 @@ defaults:
 checkpoint: checkpoints/pi0_needle.pt
 episodes: 1
 hold_steps: 0                # real inference time is spent in wall clock; no simulated holds
+jaw_hold: 0                  # > 0: a closing jaw command held this many steps (docs/execution.md, "Jaw closures")
 threads: 2
 compile: false               # true: the denoiser's per-step head through torch.compile (the latency
                              # check's first, untimed call compiles it; docs/benchmarks.md, "Policy latency")

@@ -12,8 +12,10 @@ A policy in the estimated object frame (``delta_reference="estimate"``) also rep
 replan, how far its own estimate of the arm's reference (the point its chunk is relative to) is
 from ``--point``: perception's share of where the arm goes; ``--oracle-estimate`` gives it the
 simulator's noise-free object labels instead (``Suite.tracked_truth``, what its head was trained
-to predict): what the policy's actions do with a perfect estimate. docs/results.md reads the
-needle pick, the tissue reach and resection this way.
+to predict): what the policy's actions do with a perfect estimate. ``--jaw-hold N`` executes each
+chunk through :class:`~tdhd_rl.transforms.JawClosureHold` (evaluate's ``jaw_hold=N``): a closing
+jaw command held N steps. docs/results.md reads the needle pick, the tissue reach and resection
+this way.
 
     python scripts/rollout_trace.py --checkpoint checkpoints/needle_state.pt --task needle_pick \\
         --arm left --point left_grasp_point --episodes 4 --verbose
@@ -35,6 +37,7 @@ from tdhd_rl.envs import make_env
 from tdhd_rl.envs.tasks.motion import JAW_MIDDLE as CLOSED  # a jaw command below it counts as "close"
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT, layout_start
 from tdhd_rl.modules import load_policy
+from tdhd_rl.transforms import JawClosureHold
 
 #: target position dims and jaw dim of each arm
 ARMS = {arm: (slice(layout_start(ACTION_LAYOUT, f"{arm}_pos"), layout_start(ACTION_LAYOUT, f"{arm}_pos") + 3),
@@ -64,12 +67,14 @@ def oracle_estimate(policy, env) -> None:
     policy.encoder.object_estimate = truth
 
 
-def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool, counters=(), oracle: bool = False) -> dict:
+def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose: bool, counters=(), oracle: bool = False,
+            jaw_hold: int = 0) -> dict:
     env = make_env(task, observation=policy.observation, privileged=True, seed=seed, image_size=tuple(policy.config.image_size))
     policy.sampler.generator.manual_seed(seed)  # its noise: an episode is the same whichever episodes ran before it
     if oracle:
         oracle_estimate(policy, env)
     unnormalize = policy.unnormalizer(chunk_key=keys.SAMPLES)
+    hold = JawClosureHold(jaw_hold, chunk_key=keys.SAMPLES) if jaw_hold else None
     pos, jaw = ARMS[arm]
     reference = estimate_dims(policy, arm)
     td, t, closes, rows, prev, estimate_mm = env.reset(), 0, [], [], 1.0, []
@@ -84,8 +89,11 @@ def episode(policy, task: str, seed: int, s: int, arm: str, point: str, verbose:
             obs = td.clone().unsqueeze(0)
             obs[keys.INSTRUCTION] = NonTensorStack(td[keys.INSTRUCTION])
             with torch.no_grad():
-                out = policy(obs)
-                chunk = unnormalize(out)[keys.SAMPLES][0, 0]
+                out = unnormalize(policy(obs))
+                if hold is not None:
+                    out[keys.EXEC_LEN] = torch.full(out.batch_size, s, dtype=torch.int64)
+                    out = hold(out)
+                chunk = out[keys.SAMPLES][0, 0]
             if reference is not None and point in td[keys.PRIVILEGED].keys():
                 error = out[keys.OBJECT_ESTIMATE][0, reference].numpy() - td[keys.PRIVILEGED, point].numpy()
                 estimate_mm.append(np.round(error * 1e3, 1).tolist())
@@ -146,12 +154,15 @@ def main(argv=None) -> dict:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--verbose", action="store_true", help="print every step")
     p.add_argument("--counters", nargs="*", default=(), help="privileged entries printed at each jaw closure (e.g. cuts tears connections)")
+    p.add_argument("--jaw-hold", type=int, default=0, help="a closing jaw command held this many steps (0: off)")
     p.add_argument("--oracle-estimate", action="store_true",
                    help="a policy in the estimated object frame: the simulator's object labels in place of its head's estimate")
     args = p.parse_args(argv)
     for name in ("episodes", "s", "threads"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if args.jaw_hold < 0:
+        p.error(f"--jaw-hold must be at least 0, got {args.jaw_hold}")
     torch.set_num_threads(args.threads)
     policy = load_policy(args.checkpoint).eval()
     if args.oracle_estimate and policy.config.delta_reference != "estimate":
@@ -160,7 +171,8 @@ def main(argv=None) -> dict:
         p.error(f"--s must be in [1, {policy.config.horizon}] (the policy's horizon), got {args.s}")
     out = []
     for i in range(args.episodes):
-        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose, args.counters, args.oracle_estimate)
+        ep = episode(policy, args.task, args.seed + i, args.s, args.arm, args.point, args.verbose, args.counters,
+                     args.oracle_estimate, args.jaw_hold)
         closes = ", ".join(f"t={t} at {np.round(mm, 1).tolist()}" + (f" {count}" if count else "")
                            for t, mm, count in ep["closes"][:8]) or "none"
         print(f"seed {ep['seed']}: {'success' if ep['success'] else 'FAIL'} after {ep['steps']} steps"

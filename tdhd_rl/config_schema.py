@@ -151,6 +151,8 @@ class EvaluateConfig:
     hold_steps: int = 1
     latency: str = "hold"  #: what the arm does during the hold_steps of inference: hold, or concurrent
     rtc: RTCConfig = field(default_factory=RTCConfig)
+    #: steps a closing jaw command is held for (JawClosureHold); 0: off, the chunk's jaw commands as sampled
+    jaw_hold: int = 0
     threads: int = 2
     device: str = "cpu"  #: where the policy runs (the envs and the execution stack stay on the CPU)
     compile: bool = False  #: the denoiser's per-step head through torch.compile (policy.set_compiled)
@@ -167,6 +169,7 @@ class EvaluateConfig:
         for name in ("episodes", "num_envs", "chunks_per_batch", "threads"):
             _at_least(name, getattr(self, name), 1)
         _at_least("hold_steps", self.hold_steps, 0)
+        _at_least("jaw_hold", self.jaw_hold, 0)
         from tdhd_rl.transforms.chunk_executor import LATENCIES
 
         _one_of("latency", self.latency, LATENCIES)
@@ -189,6 +192,7 @@ class DeployConfig:
     checkpoint: str = "checkpoints/pi0_needle.pt"
     episodes: int = 1
     hold_steps: int = 0
+    jaw_hold: int = 0  #: steps a closing jaw command is held (JawClosureHold); 0: off
     threads: int = 2
     compile: bool = False  #: the denoiser's per-step head through torch.compile (policy.set_compiled)
     out_dir: str = "."
@@ -196,6 +200,7 @@ class DeployConfig:
     def __post_init__(self):
         _at_least("episodes", self.episodes, 1)
         _at_least("hold_steps", self.hold_steps, 0)
+        _at_least("jaw_hold", self.jaw_hold, 0)
         _at_least("threads", self.threads, 1)
 
 

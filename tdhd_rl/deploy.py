@@ -24,7 +24,7 @@ from tdhd_rl._io import write_text_atomic
 from tdhd_rl.config_schema import DeployConfig, checked
 from tdhd_rl.modules import compiled, load_policy
 from tdhd_rl.observation import check_env_serves, env_observation
-from tdhd_rl.transforms import execution_stack
+from tdhd_rl.transforms import JawClosureHold, execution_stack
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,8 @@ def build(cfg: dict):
     except BaseException:
         base.close()
         raise
-    env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"]))
+    hold = JawClosureHold(cfg["jaw_hold"]) if cfg.get("jaw_hold") else None
+    env = TransformedEnv(base, execution_stack(policy, strategy, hold_steps=cfg["hold_steps"], jaw_hold=hold))
     return env, policy
 
 

@@ -39,7 +39,7 @@ from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT
 from tdhd_rl.metrics import hierarchical_rates, switch_jerk
 from tdhd_rl.modules import compiled, load_policy
 from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
-from tdhd_rl.transforms import MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
+from tdhd_rl.transforms import JawClosureHold, MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
 
 log = logging.getLogger(__name__)
 ENV_DEVICE = torch.device("cpu")  #: where the envs, the execution stack and the collected batches are
@@ -108,12 +108,23 @@ def build(cfg: dict, policy):
 
 
 def stack_options(cfg: dict) -> dict:
-    """The execution stack's latency model and real-time chunking, from the config; the executor
-    keeps its per-step trace (what :class:`_Episode` reads)."""
+    """The execution stack's latency model, real-time chunking and jaw closure hold, from the
+    config; the executor keeps its per-step trace (what :class:`_Episode` reads)."""
     rtc = cfg.get("rtc") or {}
     return {"hold_steps": cfg["hold_steps"], "latency": cfg.get("latency", "hold"), "trace": True,  # per-step record: _Episode
             "rtc": RealTimeChunking(schedule=rtc.get("schedule", "exp"), max_guidance_weight=rtc.get("max_guidance_weight", 5.0))
-            if rtc.get("enabled") else None}
+            if rtc.get("enabled") else None,
+            "jaw_hold": JawClosureHold(cfg["jaw_hold"]) if cfg.get("jaw_hold") else None}
+
+
+def jaw_hold_report(collector) -> dict | None:
+    """What the jaw closure hold of ``collector``'s env stack changed (:meth:`JawClosureHold.report`);
+    None where it has none or it runs in worker processes (``collector=multi_sync``)."""
+    transform = getattr(getattr(collector, "env", None), "transform", None)
+    for t in getattr(transform, "transforms", [transform]):
+        if isinstance(t, JawClosureHold):
+            return t.report()
+    return None
 
 
 def make_collector(cfg: dict, policy, strategy, makers):
@@ -215,6 +226,8 @@ def run_cell(cfg: dict) -> dict:
     cell = {"checkpoint": str(cfg["checkpoint"]), "checkpoint_sha256": digest, "env": cfg["env"],
             "strategy": cfg["strategy"], **{k: cfg.get(k) for k in ("episodes", "num_envs", "seed", "split",
                                                                    "hold_steps", "latency", "rtc")}}
+    if cfg.get("jaw_hold"):  # only where set: the cells run before the option keep resuming
+        cell["jaw_hold"] = cfg["jaw_hold"]
     return json.loads(json.dumps(cell))  # as metrics.json stores it
 
 
@@ -291,8 +304,9 @@ def evaluate(cfg, policy=None) -> dict:
             if len(episodes) >= cfg["episodes"]:
                 break
     bar.close()
+    held = jaw_hold_report(collector)
     shutdown(collector)
-    costs = {"jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
+    costs = {"jaw_hold_report": held,"jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
                       for k, v in jerk.items()},
              "clamped_steps_per_episode": {f: float(np.mean([c.get(f, 0) for c in clamps]))
                                            for f in dict.fromkeys(f for c in clamps for f in c)}}
@@ -381,6 +395,7 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "hold_steps": cfg.get("hold_steps"),
         "latency": cfg.get("latency", "hold"),
         "rtc": dict(cfg.get("rtc") or {"enabled": False}),
+        "jaw_hold": int(cfg.get("jaw_hold") or 0),  # steps a closing jaw command was held (0: off)
         "episodes": len(episodes),
         "rates": {k: {"value": r.value, "successes": r.successes, "trials": r.trials, "ci95": r.interval} for k, r in rates.items()},
         "mean_exec_len": {s: (float(np.mean(v)) if v else None) for s, v in exec_by_stage.items()},
@@ -393,7 +408,8 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
         "replans_per_episode": float(np.mean([ep["chunks"] for ep in episodes])) if episodes else None,
         # the commanded TCP positions' jerk [m/s^3] in the four-step windows that overlap a
         # chunk switch (holds and carried steps included) and in the others (metrics.switch_jerk);
-        # the steps the safety layer clamped per episode, per flag
+        # the steps the safety layer clamped per episode, per flag; what the jaw closure hold changed
+        # (jaw_hold_report: its counts; None where it is off or ran in worker processes)
         **(costs or {}),
         # the recorded episodes of env 0 (MultiViewVideo), with their outcome
         "videos": {f"videos/env0_episode{ep['env_episode']}.gif": {s: ep[s] for s in stages}

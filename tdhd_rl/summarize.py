@@ -67,7 +67,15 @@ def _latency(metrics: dict) -> str:
     """How a run executed chunks beside its strategy: "" for evaluate's default (the arm holds one
     step during inference), else ``"hold d=3"``, e.g. ``"concurrent d=1 + RTC"``, ``"concurrent d=1 + RTC (zeros mask, beta=1)"``
     (``latency``, ``hold_steps``, ``rtc`` of its metrics.json: the schedule and beta where they are
-    not the paper's)."""
+    not the paper's), with ``"jaw hold 6"`` after it where closing jaw commands were held
+    (``jaw_hold``): ``"jaw hold 6"``, ``"hold d=3, jaw hold 6"``."""
+    label = _delay(metrics)
+    hold = int(metrics.get("jaw_hold") or 0)
+    return ", ".join(x for x in (label, f"jaw hold {hold}" if hold else "") if x)
+
+
+def _delay(metrics: dict) -> str:
+    """:func:`_latency` without the jaw hold: the latency model and real-time chunking."""
     latency = metrics.get("latency") or "hold"
     rtc = bool((metrics.get("rtc") or {}).get("enabled"))
     if latency == "hold" and not rtc and metrics.get("hold_steps") in (None, 1):

@@ -155,6 +155,31 @@ def test_evaluate_with_concurrent_latency_and_rtc(tiny_checkpoint, tmp_path, str
     assert f"{label}, concurrent d=2 + RTC" in table and f"{label}, concurrent d=2 |" in table
 
 
+def test_evaluate_holds_and_reports_jaw_closures(tiny_checkpoint, tmp_path):
+    import csv
+
+    from tdhd_rl.evaluate import evaluate
+    from tdhd_rl.summarize import summarize
+
+    for hold in (0, 6):
+        out = tmp_path / f"hold_{hold}"
+        metrics = evaluate(eval_cfg(tiny_checkpoint, out, "fixed", episodes=2, jaw_hold=hold, **S5, **{"video.episodes": 0}))
+        assert metrics["jaw_hold"] == hold
+        if not hold:
+            assert metrics["jaw_hold_report"] is None and "jaw_hold" not in metrics["cell"]  # the cells run before it resume
+            continue
+        rows = list(csv.DictReader((out / "chunks.csv").open()))
+        report = metrics["jaw_hold_report"]
+        assert metrics["cell"]["jaw_hold"] == 6 and report["steps"] == 6
+        # every chunk the collector asked for, at least the recorded ones; their executed steps counted
+        assert report["chunks"] >= len(rows) and report["executed_steps"] >= 5 * len(rows)
+        assert 0 <= report["changed_commands"] <= 2 * report["executed_steps"]
+    table = summarize(tmp_path)
+    assert "jaw hold 6" in table and table.count("jaw hold") == 1  # the held cell its own condition
+    with pytest.raises(ValueError, match="jaw_hold"):
+        evaluate(eval_cfg(tiny_checkpoint, tmp_path / "bad", "fixed", jaw_hold=-1, **S5))
+
+
 def test_invalid_strategy_fails_before_any_env(tiny_checkpoint, tmp_path):
     from tdhd_rl.evaluate import evaluate
 

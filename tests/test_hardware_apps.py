@@ -59,6 +59,19 @@ def test_deploy_runs_the_policy_and_tdhd_on_the_sim_backend(tmp_path):
 
 
 @pytest.mark.skipif(not CKPT.exists(), reason="the shipped checkpoint is missing")
+def test_deploy_builds_the_jaw_closure_hold_it_is_asked_for():
+    from tdhd_rl.deploy import build
+    from tdhd_rl.transforms import JawClosureHold
+
+    for hold, expected in ((0, []), (4, [4])):
+        env, _ = build(cfg_of("deploy", ["env.backend=sim", "env.name=needle_reach", f"checkpoint={CKPT}", f"jaw_hold={hold}"]))
+        try:
+            assert [t.steps for t in env.transform.transforms if isinstance(t, JawClosureHold)] == expected
+        finally:
+            env.close()
+
+
+@pytest.mark.skipif(not CKPT.exists(), reason="the shipped checkpoint is missing")
 def test_deploy_refuses_a_watchdog_shorter_than_inference(tmp_path):
     from tdhd_rl.deploy import run
 

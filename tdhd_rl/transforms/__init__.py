@@ -14,6 +14,7 @@ from tdhd_rl.transforms.horizon_rule import (
     trajectory_divergence,
     validate_rule_parameters,
 )
+from tdhd_rl.transforms.jaw_hold import JawClosureHold, hold_closures
 from tdhd_rl.transforms.rtc import SCHEDULES, RealTimeChunking, rtc_prefix_weights
 from tdhd_rl.transforms.strategy import HorizonStrategy, samples_divergence
 from tdhd_rl.transforms.tdhd import TDHDTransform
@@ -31,6 +32,7 @@ __all__ = [
     "DenoisingSpreadGate",
     "FixedHorizon",
     "HorizonStrategy",
+    "JawClosureHold",
     "MultiViewVideo",
     "TDHDTransform",
     "TemporalEnsemble",
@@ -43,6 +45,7 @@ __all__ = [
     "denoising_spread",
     "execution_stack",
     "gated_policy",
+    "hold_closures",
     "rtc_prefix_weights",
     "sample_spread",
     "samples_divergence",

@@ -26,6 +26,7 @@ from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 
 from tdhd_rl import keys
 from tdhd_rl.transforms.chunk_executor import ChunkExecutor
+from tdhd_rl.transforms.jaw_hold import JawClosureHold
 from tdhd_rl.transforms.rtc import RealTimeChunking
 from tdhd_rl.transforms.strategy import HorizonStrategy
 
@@ -79,9 +80,11 @@ def _unnormalizers(policy, strategy: HorizonStrategy) -> tuple[list, list]:
 
 
 def _stack_parts(policy, strategy: HorizonStrategy, *, hold_steps: int, latency: str,
-                 rtc: RealTimeChunking | None, trace: bool) -> tuple[dict, list]:
-    """The executor's arguments and the transforms above it (unnormalizers, strategy, RTC), with
-    the policy configured for them."""
+                 rtc: RealTimeChunking | None, trace: bool, jaw_hold: JawClosureHold | None = None) -> tuple[dict, list]:
+    """The executor's arguments and the transforms above it (jaw hold, unnormalizers, strategy,
+    RTC), with the policy configured for them."""
+    if jaw_hold is not None and not isinstance(jaw_hold, JawClosureHold):
+        raise TypeError(f"jaw_hold must be a JawClosureHold transform or None, got {type(jaw_hold).__name__}.")
     if rtc is not None and not isinstance(rtc, RealTimeChunking):
         raise TypeError(f"rtc must be a RealTimeChunking transform or None, got {type(rtc).__name__}.")
     if rtc is not None and latency != "concurrent":
@@ -102,13 +105,16 @@ def _stack_parts(policy, strategy: HorizonStrategy, *, hold_steps: int, latency:
     elif set_guidance is not None:
         set_guidance(None)
     before, after = _unnormalizers(policy, strategy)
-    # Compose's inverse runs last to first: (unnormalize the samples,) strategy, (unnormalize the chunk,) executor;
-    # observations run first to last: the executor reports what runs next, RTC turns it into the guidance
-    return executor, [*after, strategy, *before, *([rtc] if rtc is not None else [])]
+    # Compose's inverse runs last to first: (unnormalize the samples,) strategy, (unnormalize the chunk,)
+    # (jaw hold,) executor; observations run first to last: the executor reports what runs next, RTC
+    # turns it into the guidance
+    return executor, [*([jaw_hold] if jaw_hold is not None else []), *after, strategy, *before,
+                      *([rtc] if rtc is not None else [])]
 
 
 def execution_stack(policy, strategy: HorizonStrategy, *, hold_steps: int = 0, latency: str = "hold",
-                    rtc: RealTimeChunking | None = None, trace: bool = False) -> Compose:
+                    rtc: RealTimeChunking | None = None, trace: bool = False,
+                    jaw_hold: JawClosureHold | None = None) -> Compose:
     """``Compose(ChunkExecutor(horizon=policy.horizon, hold_steps=...), policy.unnormalizer(), strategy)``.
 
     Goes into the env (``TransformedEnv(env, execution_stack(policy, strategy))``): the strategy
@@ -126,6 +132,9 @@ def execution_stack(policy, strategy: HorizonStrategy, *, hold_steps: int = 0, l
             (``policy.set_inpainting_guidance(rtc.max_guidance_weight)``). Needs
             ``latency="concurrent"``. None (default): no guidance (and the policy's turned off).
         trace (bool): keep the executor's per-step trace.
+        jaw_hold (JawClosureHold, optional): closing jaw commands held for a whole closure, on the
+            chunk in the env's units (after the unnormalizer, before the executor). None
+            (default): the chunk's jaw commands as the strategy picked them.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -137,13 +146,14 @@ def execution_stack(policy, strategy: HorizonStrategy, *, hold_steps: int = 0, l
         >>> rollout["next", "exec", "exec_len"].shape
         torch.Size([2, 3])
     """
-    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace)
+    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace,
+                                   jaw_hold=jaw_hold)
     return Compose(ChunkExecutor(**executor), *above)
 
 
 def batched_execution_env(makers, policy, strategy: HorizonStrategy, *, parallel: bool = False, hold_steps: int = 0,
                           latency: str = "hold", rtc: RealTimeChunking | None = None,
-                          trace: bool = False) -> TransformedEnv:
+                          trace: bool = False, jaw_hold: JawClosureHold | None = None) -> TransformedEnv:
     """The execution stack over a batch of envs, with the executor inside each env:
     ``TransformedEnv(SerialEnv(n, [TransformedEnv(make(), ChunkExecutor) ...]), Compose(unnormalizer,
     strategy, ...))``.
@@ -163,7 +173,7 @@ def batched_execution_env(makers, policy, strategy: HorizonStrategy, *, parallel
     Keyword Args:
         parallel (bool): :class:`~torchrl.envs.ParallelEnv` (one process per env) instead of
             :class:`~torchrl.envs.SerialEnv`. Defaults to False.
-        hold_steps, latency, rtc, trace: as for :func:`execution_stack`.
+        hold_steps, latency, rtc, trace, jaw_hold: as for :func:`execution_stack`.
 
     Example:
         >>> import functools
@@ -178,7 +188,8 @@ def batched_execution_env(makers, policy, strategy: HorizonStrategy, *, parallel
     makers = list(makers)
     if not makers:
         raise ValueError("batched_execution_env needs at least one env maker, got none.")
-    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace)
+    executor, above = _stack_parts(policy, strategy, hold_steps=hold_steps, latency=latency, rtc=rtc, trace=trace,
+                                   jaw_hold=jaw_hold)
     workers = [functools.partial(_executing_env, make, executor) for make in makers]
     base = (ParallelEnv if parallel else SerialEnv)(len(workers), workers)
     return TransformedEnv(base, Compose(*above))
@@ -191,11 +202,11 @@ def _executing_env(make, executor: dict):
     return TransformedEnv(make(), ChunkExecutor(**executor), auto_unwrap=True)
 
 
-def gated_policy(policy, strategy: HorizonStrategy) -> TensorDictSequential:
-    """``TensorDictSequential(policy, strategy, policy.unnormalizer())``: observations in, the
-    chunk to execute (``("vla_action", "chunk")``, env units) and its length
+def gated_policy(policy, strategy: HorizonStrategy, *, jaw_hold: JawClosureHold | None = None) -> TensorDictSequential:
+    """``TensorDictSequential(policy, strategy, policy.unnormalizer()[, jaw_hold])``: observations
+    in, the chunk to execute (``("vla_action", "chunk")``, env units) and its length
     (``("vla_action", "exec_len")``) out. Configures the policy for the strategy
-    (:func:`configure_policy`).
+    (:func:`configure_policy`); ``jaw_hold`` as for :func:`execution_stack`.
 
     Example:
         >>> from tdhd_rl.language import InstructionTokenizer
@@ -204,9 +215,11 @@ def gated_policy(policy, strategy: HorizonStrategy) -> TensorDictSequential:
         >>> policy = make_policy(tokenizer=InstructionTokenizer(["reach the needle"]), seed=0)
         >>> actor = gated_policy(policy, FixedHorizon(10))  # K = 1, first 10 steps
     """
+    if jaw_hold is not None and not isinstance(jaw_hold, JawClosureHold):
+        raise TypeError(f"jaw_hold must be a JawClosureHold transform or None, got {type(jaw_hold).__name__}.")
     configure_policy(policy, strategy)
     before, after = _unnormalizers(policy, strategy)
-    return TensorDictSequential(policy, *before, strategy, *after)
+    return TensorDictSequential(policy, *before, strategy, *after, *([jaw_hold] if jaw_hold is not None else []))
 
 
 @functools.lru_cache(maxsize=4)
