@@ -173,7 +173,7 @@ def test_evaluate_holds_and_reports_jaw_closures(tiny_checkpoint, tmp_path):
         assert metrics["cell"]["jaw_hold"] == 6 and report["steps"] == 6
         # every chunk the collector asked for, at least the recorded ones; their executed steps counted
         assert report["chunks"] >= len(rows) and report["executed_steps"] >= 5 * len(rows)
-        assert 0 <= report["changed_commands"] <= 2 * report["executed_steps"]
+        assert 0 <= report["extended_commands"] <= 2 * report["executed_steps"]
     table = summarize(tmp_path)
     assert "jaw hold 6" in table and table.count("jaw hold") == 1  # the held cell its own condition
     with pytest.raises(ValueError, match="jaw_hold"):

@@ -40,8 +40,8 @@ def test_the_transform_counts_what_it_changed_among_the_executed_steps():
     td = TensorDict({keys.CHUNK: chunk, keys.EXEC_LEN: torch.tensor([4, 8])}, [2])
     out = hold(td)
     assert out[keys.CHUNK][0, :, 13].tolist() == [OPEN, OPEN, SHUT, SHUT, SHUT, SHUT, OPEN, OPEN]
-    # executed: steps 0-3 of chunk 0 (changed: 2, 3) and all 8 of chunk 1 (none)
-    assert hold.report() == {"steps": 4, "chunks": 2, "executed_steps": 12, "changed_commands": 2}
+    # executed: steps 0-3 of chunk 0 (step 3 turned from open to closed; step 2 was closing) and all 8 of chunk 1
+    assert hold.report() == {"steps": 4, "chunks": 2, "executed_steps": 12, "extended_commands": 1}
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -107,7 +107,7 @@ def test_the_execution_stack_executes_whole_closures():
         jaw = trace["action"][..., 6].reshape(-1, 12)
         runs[hold is None] = _closing_runs(jaw, trace["valid"].reshape(-1, 12), 0.0)
         if hold is not None:
-            assert hold.chunks == 24 and hold.changed > 0
+            assert hold.chunks == 24 and hold.extended > 0
     assert runs[True] and all(length == 1 for _, length, _ in runs[True])
     # held: each closure 3 steps (steps 1-3, 5-7 of the 8 executed), or to the end of what is executed
     assert runs[False] and all(length == 3 or start + length == executed for start, length, executed in runs[False])

@@ -49,9 +49,11 @@ class JawClosureHold(Transform):
     ``TensorDictSequential`` (``forward``), or in the env stack right above the
     :class:`~tdhd_rl.transforms.ChunkExecutor` (the inverse direction;
     ``execution_stack(..., jaw_hold=...)``). An explicit layer, so it reports what it changed:
-    :attr:`changed` counts the jaw commands it replaced among each chunk's executed steps (the
-    first ``("vla_action", "exec_len")``, all H where no length is there yet) over all calls,
-    :attr:`chunks` the chunks it saw, :attr:`executed` the executed steps.
+    :attr:`extended` counts the opening jaw commands it turned into closing ones among each
+    chunk's executed steps (the first ``("vla_action", "exec_len")``, all H where no length is
+    there yet) over all calls, :attr:`chunks` the chunks it saw, :attr:`executed` the executed
+    steps (per jaw dim: ``extended`` is at most ``len(dims) * executed``). Closing commands it
+    only sets to ``closed`` are not counted.
 
     Args:
         steps (int): the closure's length in control steps, >= 1 (1: only the commands already
@@ -68,8 +70,8 @@ class JawClosureHold(Transform):
         >>> td = TensorDict({("vla_action", "chunk"): torch.tensor([[[0.5], [0.1], [0.5], [0.5]]])}, [1])
         >>> hold(td)["vla_action", "chunk"][0, :, 0].tolist()
         [0.5, 0.0, 0.0, 0.0]
-        >>> hold.changed, hold.executed
-        (3, 4)
+        >>> hold.extended, hold.executed
+        (2, 4)
     """
 
     def __init__(self, steps: int, *, dims=None, threshold: float | None = None, closed: float | None = None,
@@ -89,7 +91,7 @@ class JawClosureHold(Transform):
             raise ValueError(f"JawClosureHold: the closed command {closed!r} must be below the threshold {threshold!r}.")
         self.threshold, self.closed = float(threshold), float(closed)
         self.chunk_key, self.exec_len_key = chunk_key, exec_len_key
-        self.changed = self.chunks = self.executed = 0
+        self.extended = self.chunks = self.executed = 0
 
     def _hold(self, tensordict: TensorDictBase) -> TensorDictBase:
         chunk = tensordict.get(self.chunk_key, None)
@@ -103,17 +105,18 @@ class JawClosureHold(Transform):
         executed = torch.ones(chunk.shape[:-1], dtype=torch.bool, device=chunk.device)
         if exec_len is not None:
             executed = torch.arange(horizon, device=chunk.device) < exec_len.reshape(*exec_len.shape, 1).to(chunk.device)
-        diff = (held[..., self.dims] != chunk[..., self.dims]) & executed.unsqueeze(-1)
-        self.changed += int(diff.sum())
+        # opening commands the hold turned into closing ones (closing ones it only sets to ``closed``)
+        extended = (chunk[..., self.dims] >= self.threshold) & (held[..., self.dims] < self.threshold)
+        self.extended += int((extended & executed.unsqueeze(-1)).sum())
         self.executed += int(executed.sum())
         self.chunks += int(executed[..., 0].numel())
         tensordict.set(self.chunk_key, held)
         return tensordict
 
     def report(self) -> dict:
-        """What the hold did: ``steps``, and the counts of chunks, executed steps and jaw
-        commands it changed (:attr:`changed`), for metrics."""
-        return {"steps": self.steps, "chunks": self.chunks, "executed_steps": self.executed, "changed_commands": self.changed}
+        """What the hold did: ``steps``, and the counts of chunks, executed steps and opening jaw
+        commands it turned into closing ones (:attr:`extended`), for metrics."""
+        return {"steps": self.steps, "chunks": self.chunks, "executed_steps": self.executed, "extended_commands": self.extended}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._hold(tensordict)
