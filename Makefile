@@ -14,8 +14,8 @@
 #                   data and training (checkpoints/<suite>_<family>.pt, tdhd_<suite>_<family>)
 # make train-needle-image : the needle image policy in the estimated object frame, from nothing
 #                   (checkpoints/needle_image.pt and its TDHD strategy tdhd_needle_image; docs/results.md)
-# make train-tissue-image : the same for the tissue suite (checkpoints/tissue_image.pt and tdhd_tissue_image;
-#                   docs/results.md)
+# make train-tissue-image : the same for the tissue suite, with one round of demonstrations from the policy's
+#                   own states (checkpoints/tissue_image.pt and tdhd_tissue_image; docs/results.md)
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -164,7 +164,10 @@ train-needle-image: $(STAMP)
 # on the tissue subtasks' labelled expert frames, pi0_localize_estimate_staged (the left arm's targets
 # from the left wrist view's estimate of the lesion point, the right arm's from its estimate of the
 # cut target: the view the pretrained head locates both best from; per-stage action statistics),
-# stage-balanced batches, H = 25, the sample head, 10000 steps of batch 64 on two threads
+# stage-balanced batches, H = 25, the sample head, 10000 steps of batch 64 on two threads; then one round of
+# demonstrations from that policy's own states (200 whole-suite episodes, data seed 70000: it drives the first
+# k steps, k uniform in [0, 120], 25 actions a chunk, the expert the rest) and the policy fine-tuned on them and
+# the 600, 3000 steps at lr 1e-4. Evaluated with jaw_hold=6 (docs/results.md)
 TISSUE_IMAGE_RUN ?= runs/image/tissue_est
 train-tissue-image: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' out_dir=data/tissue_img_suite episodes_per_task=600 seed=20000
@@ -173,9 +176,15 @@ train-tissue-image: $(STAMP)
 		balance=stage policy.width=128 policy.depth=3 policy.horizon=25 policy.prediction=sample data_dir=data/tissue_img_suite \
 		init_stem=runs/image/pretrain_tissue_w128/stem.pt out_dir=$(TISSUE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
 		'augment_cameras=[exterior]' threads=2
-	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_IMAGE_RUN)/policy.pt data_dir=data/tissue_img_suite 'tasks=[tissue]' \
+	$(BIN)/python -m tdhd_rl.collect suite=tissue 'tasks=[tissue]' out_dir=data/tissue_img_takeover seed=70000 episodes_per_task=200 \
+		takeover.checkpoint=$(TISSUE_IMAGE_RUN)/policy.pt takeover.max_step=120 takeover.execute=25
+	$(BIN)/python -m tdhd_rl.train suite=tissue 'tasks=[tissue]' policy=pi0_localize_estimate_staged 'policy.estimate_cameras=[left_wrist]' \
+		balance=stage policy.width=128 policy.depth=3 policy.horizon=25 policy.prediction=sample \
+		'data_dir=[data/tissue_img_suite,data/tissue_img_takeover]' init_from=$(TISSUE_IMAGE_RUN)/policy.pt out_dir=$(TISSUE_IMAGE_RUN)_to1 \
+		seed=0 steps=3000 lr=1e-4 warmup_steps=100 augment_shift=4 'augment_cameras=[exterior]' threads=2
+	$(BIN)/python -m tdhd_rl.calibrate suite=tissue checkpoint=$(TISSUE_IMAGE_RUN)_to1/policy.pt data_dir=data/tissue_img_suite 'tasks=[tissue]' \
 		out=conf/strategy/tdhd_tissue_image.yaml report_dir=docs/calibration
-	mkdir -p checkpoints && cp $(TISSUE_IMAGE_RUN)/policy.pt checkpoints/tissue_image.pt
+	mkdir -p checkpoints && cp $(TISSUE_IMAGE_RUN)_to1/policy.pt checkpoints/tissue_image.pt
 
 reproduce: reproduce-needle reproduce-tissue
 

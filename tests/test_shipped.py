@@ -149,4 +149,6 @@ def test_image_checkpoint_reads_the_views_and_is_calibrated(suite):
     assert isinstance(strategy, TDHDTransform) and strategy.num_samples == 2
     assert strategy.theta_abs == pytest.approx(report["theta_abs"]) and strategy.r_thresh == pytest.approx(report["r_thresh"])
     text = strategy_path.read_text()
-    assert f"checkpoint=runs/image/{suite}_est/policy.pt" in text and "split=test" in text
+    # the run the make target copies (the tissue one's after its round of takeover demonstrations)
+    run = {"needle": "runs/image/needle_est", "tissue": "runs/image/tissue_est_to1"}[suite]
+    assert f"checkpoint={run}/policy.pt" in text and "split=test" in text

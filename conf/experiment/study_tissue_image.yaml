@@ -10,6 +10,7 @@ defaults:
   - study_tissue
 
 checkpoint: checkpoints/tissue_image.pt
+jaw_hold: 6                 # its closures held, as it was measured (docs/results.md, make train-tissue-image)
 hydra:
   sweep:
     dir: runs/study/tissue_image
