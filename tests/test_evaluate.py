@@ -175,7 +175,9 @@ def test_evaluate_holds_and_reports_jaw_closures(tiny_checkpoint, tmp_path):
         assert report["chunks"] >= len(rows) and report["executed_steps"] >= 5 * len(rows)
         assert 0 <= report["extended_commands"] <= 2 * report["executed_steps"]
     table = summarize(tmp_path)
-    assert "jaw hold 6" in table and table.count("jaw hold") == 1  # the held cell its own condition
+    rows = [line for line in table.splitlines() if "FixedHorizon(s=5" in line]
+    # the held and the unheld cell are rows of their own (summarize does not pool them)
+    assert len(rows) >= 2 and any("jaw hold 6" in r for r in rows) and any("jaw hold" not in r for r in rows)
     with pytest.raises(ValueError, match="jaw_hold"):
         evaluate(eval_cfg(tiny_checkpoint, tmp_path / "bad", "fixed", jaw_hold=-1, **S5))
 
