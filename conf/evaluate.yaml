@@ -28,7 +28,7 @@ latency: hold               # what the arm does during those steps: hold (its la
                             # concurrent (keeps executing the running chunk; the new one takes over
                             # at its step hold_steps; docs/execution.md)
 jaw_hold: 0                 # > 0: a closing jaw command and the jaw_hold - 1 steps after it close (one
-                            # closure of the rate-limited jaw, ~5 steps from open; docs/execution.md,
+                            # closure of the rate-limited jaw, >= 4 steps from open; docs/execution.md,
                             # "Jaw closures"); 0: the chunk's jaw commands as sampled
 rtc:                        # real-time chunking (Black et al. 2025) on top of any strategy
   enabled: false            # true needs latency=concurrent: the next chunk is inpainted against the running one

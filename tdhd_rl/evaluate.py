@@ -306,7 +306,8 @@ def evaluate(cfg, policy=None) -> dict:
     bar.close()
     held = jaw_hold_report(collector)
     shutdown(collector)
-    costs = {"jaw_hold_report": held,"jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
+    costs = {"jaw_hold_report": held,
+             "jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
                       for k, v in jerk.items()},
              "clamped_steps_per_episode": {f: float(np.mean([c.get(f, 0) for c in clamps]))
                                            for f in dict.fromkeys(f for c in clamps for f in c)}}

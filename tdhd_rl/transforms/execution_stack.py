@@ -33,6 +33,11 @@ from tdhd_rl.transforms.strategy import HorizonStrategy
 __all__ = ["batched_execution_env", "checkpoint_chunk_policy", "configure_policy", "execution_stack", "gated_policy"]
 
 
+def _check_jaw_hold(jaw_hold) -> None:
+    if jaw_hold is not None and not isinstance(jaw_hold, JawClosureHold):
+        raise TypeError(f"jaw_hold must be a JawClosureHold transform or None, got {type(jaw_hold).__name__}.")
+
+
 def _check(strategy) -> None:
     if not isinstance(strategy, HorizonStrategy):
         raise TypeError(
@@ -83,8 +88,7 @@ def _stack_parts(policy, strategy: HorizonStrategy, *, hold_steps: int, latency:
                  rtc: RealTimeChunking | None, trace: bool, jaw_hold: JawClosureHold | None = None) -> tuple[dict, list]:
     """The executor's arguments and the transforms above it (jaw hold, unnormalizers, strategy,
     RTC), with the policy configured for them."""
-    if jaw_hold is not None and not isinstance(jaw_hold, JawClosureHold):
-        raise TypeError(f"jaw_hold must be a JawClosureHold transform or None, got {type(jaw_hold).__name__}.")
+    _check_jaw_hold(jaw_hold)
     if rtc is not None and not isinstance(rtc, RealTimeChunking):
         raise TypeError(f"rtc must be a RealTimeChunking transform or None, got {type(rtc).__name__}.")
     if rtc is not None and latency != "concurrent":
@@ -215,8 +219,7 @@ def gated_policy(policy, strategy: HorizonStrategy, *, jaw_hold: JawClosureHold 
         >>> policy = make_policy(tokenizer=InstructionTokenizer(["reach the needle"]), seed=0)
         >>> actor = gated_policy(policy, FixedHorizon(10))  # K = 1, first 10 steps
     """
-    if jaw_hold is not None and not isinstance(jaw_hold, JawClosureHold):
-        raise TypeError(f"jaw_hold must be a JawClosureHold transform or None, got {type(jaw_hold).__name__}.")
+    _check_jaw_hold(jaw_hold)
     configure_policy(policy, strategy)
     before, after = _unnormalizers(policy, strategy)
     return TensorDictSequential(policy, *before, strategy, *after, *([jaw_hold] if jaw_hold is not None else []))

@@ -35,10 +35,11 @@ class JawClosureHold(Transform):
     """Turn each closing jaw command of the chunk to execute into a whole closure.
 
     The arms' jaws are rate-limited (``SceneConfig.max_jaw_speed``, 4 rad/s: 0.13 rad a 30 Hz
-    step, so an open jaw needs about five steps of closing commands to shut), and the tissue
-    scene cuts only at a closure that shuts the blades. The scripted experts hold a closure
-    until it completes; a policy's chunk often does not (a command below ``threshold`` for one
-    step, then open again: the jaw moves a fifth of the way and closes on nothing;
+    step, so the target of an open jaw, 0.55 rad, needs at least four steps of closing commands
+    to reach shut, the motor following behind), and the tissue scene cuts only at a closure that
+    shuts the blades. The scripted experts hold a closure until it completes; a policy's chunk
+    often does not (a command below ``threshold`` for one step, then open again: the jaw's
+    target moves a quarter of the way and the blades close on nothing;
     docs/results.md). This transform makes the jaw command an event: in the chunk at
     ``("vla_action", "chunk")`` ``[*B, H, A]`` (env units, after the unnormalizer) a command of
     any of the jaw ``dims`` below ``threshold`` and the ``steps - 1`` after it command
