@@ -117,6 +117,19 @@ def test_resume_continues_the_same_run(data_dir, tmp_path):
         torch.testing.assert_close(a, b, msg=name)
 
 
+def test_validation_leaves_the_training_unchanged(data_dir, tmp_path):
+    # eval_every only sets how often the test split is read: the weights trained are the same
+    often = Trainer(cfg(data_dir, tmp_path / "often", eval_every=1))
+    often.run()
+    seldom = Trainer(cfg(data_dir, tmp_path / "seldom", eval_every=6))
+    seldom.run()
+    for model in ("policy", "ema"):
+        for (name, a), (_, b) in zip(getattr(often, model).state_dict().items(), getattr(seldom, model).state_dict().items()):
+            assert torch.equal(a, b), f"{model}.{name}"
+    logged = lambda run: (tmp_path / run / "train" / "scalars" / "val_loss.csv").read_text().splitlines()
+    assert len(logged("often")) == 6 and len(logged("seldom")) == 1
+
+
 @pytest.mark.parametrize("overrides, match", [(dict(steps=0), "steps"), (dict(ema_decay=1.0), "ema_decay"), (dict(lr=0), "lr"),
                                               (dict(logger="wandb"), "logger must be 'csv' or 'tensorboard', got 'wandb'"),
                                               (dict(padding="zero"), r"padding must be one of \('mask', 'hold'\), got 'zero'")])

@@ -1,0 +1,10 @@
+# DenoisingSpreadGate thresholds calibrated for one checkpoint (python -m tdhd_rl.calibrate):
+#   checkpoint=checkpoints/tissue_image.pt data_dir=data/tissue_img_suite split=test
+#   observations=1024 quantile=0.95 seed=0
+# on those chunks the rule picks a mean executed length of 17.47 steps.
+_target_: tdhd_rl.transforms.DenoisingSpreadGate
+theta_abs: 0.473405
+r_thresh: 1.45629
+s_min: 5
+s_max: 25
+xi: 1.0e-06
