@@ -146,7 +146,8 @@ train-tissue-octo train-tissue-rdt: train-tissue-%: $(STAMP)
 # 600 labelled whole-suite episodes with the three views (data seed 20000), the width-128 stem
 # pretrained on 12,849 labelled expert frames (python -m tdhd_rl.pretrain), pi0_localize_estimate
 # (the reference from the left wrist's estimate) with the state recipe's action settings, 10000 steps
-# of batch 64 on two threads, TDHD calibrated on its test split; each stage resumes where it stopped
+# of batch 64 on two threads (the test split's loss every 2500 steps: it does not change the weights trained), TDHD
+# calibrated on its test split; each stage resumes where it stopped
 NEEDLE_IMAGE_RUN ?= runs/image/needle_est
 train-needle-image: $(STAMP)
 	$(BIN)/python -m tdhd_rl.collect 'tasks=[needle]' out_dir=data/needle_img_suite episodes_per_task=600 seed=20000
@@ -154,7 +155,7 @@ train-needle-image: $(STAMP)
 	$(BIN)/python -m tdhd_rl.train policy=pi0_localize_estimate 'policy.estimate_cameras=[left_wrist]' policy.width=128 \
 		policy.depth=3 policy.horizon=25 policy.prediction=sample policy.expert_width=96 'tasks=[needle]' data_dir=data/needle_img_suite \
 		init_stem=runs/image/pretrain_needle_w128/stem.pt out_dir=$(NEEDLE_IMAGE_RUN) seed=0 steps=10000 augment_shift=4 \
-		'augment_cameras=[exterior]' threads=2
+		'augment_cameras=[exterior]' threads=2 eval_every=2500
 	$(BIN)/python -m tdhd_rl.calibrate checkpoint=$(NEEDLE_IMAGE_RUN)/policy.pt data_dir=data/needle_img_suite 'tasks=[needle]' \
 		out=conf/strategy/tdhd_needle_image.yaml report_dir=docs/calibration
 	mkdir -p checkpoints && cp $(NEEDLE_IMAGE_RUN)/policy.pt checkpoints/needle_image.pt
