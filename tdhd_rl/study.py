@@ -9,7 +9,7 @@ per cell, from one machine or several) and writes into ``--out-dir``:
 - ``pareto.png``: SR_e2e against policy calls per episode, a panel per condition
   (:func:`tdhd_rl.summarize.plot_pareto`);
 - ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent), a panel per
-  disturbance setting, a line per strategy;
+  disturbance setting (and jaw hold, where the closures were held), a line per strategy;
 - ``level.png`` (with ``--level <disturbance>``): SR_e2e against that disturbance's level;
 - ``events.png``: TDHD's executed length and divergence around each stage's contact event
   (the control step at which the stage's predicate first held: the grasp, the lift, the
@@ -29,7 +29,7 @@ from tdhd_rl._io import write_text_atomic
 from tdhd_rl.summarize import (_is_tdhd, error_bar, load_runs, plot_pareto, save_png, strategy_label,
                                summarize)
 
-__all__ = ["event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
+__all__ = ["delay_panels", "event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
 
 DELAYS = ("hold d=0", "", "hold d=3", "concurrent d=3")  #: the delay labels in plotting order ("": d=1 hold)
 
@@ -51,24 +51,39 @@ def _styles(runs: list[dict]) -> dict:
                 dict(marker="o", color=f"C{[0, 1, 2, 4, 5, 6, 7, 8, 9][others.index(n) % 9]}")) for n in names}
 
 
-def plot_delay(runs: list[dict], path: str | Path) -> Path:
-    """SR_e2e against the inference delay, one panel per (env, disturbances), one line per
-    strategy (each fixed horizon, TDHD, the other strategies; a strategy's colour is the same
-    in every panel); Wilson 95% bars."""
+def delay_panels(runs: list[dict]) -> dict[str, dict]:
+    """The evaluation runs of :func:`plot_delay` by panel: ``{title: {"delays": [latency model,
+    ...], "lines": {strategy: {x: run}}}}``, a panel per (env, disturbances, jaw hold), x the
+    index of the run's latency model (:data:`DELAYS` order) in the panel's ``delays``."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
-    panels = list(dict.fromkeys((r["env"], r["disturbances"]) for r in evaluation))
-    if not panels:
-        raise ValueError("no evaluation runs to plot.")
-    styles = _styles(evaluation)
-    fig, axes = _figure(len(panels))
-    for ax, (env, disturbances) in zip(axes[0], panels):
-        panel = [r for r in evaluation if (r["env"], r["disturbances"]) == (env, disturbances)]
-        delays = [d for d in DELAYS if any(r["delay"] == d for r in panel)]
+    groups = defaultdict(list)
+    for r in evaluation:
+        hold = f"jaw hold {r['jaw_hold']}" if r.get("jaw_hold") else ""
+        title = ", ".join(x for x in (r["env"], r["disturbances"] or "no disturbances", hold) if x)
+        groups[title].append(r)
+    panels = {}
+    for title, panel in groups.items():
+        delays = [d for d in DELAYS if any(r["latency_model"] == d for r in panel)]
         lines = defaultdict(dict)
         for r in panel:
-            if r["delay"] in delays:
-                lines[strategy_label(r)][delays.index(r["delay"])] = r
-        for i, (name, points) in enumerate(sorted(lines.items())):
+            if r["latency_model"] in delays:
+                lines[strategy_label(r)][delays.index(r["latency_model"])] = r
+        panels[title] = {"delays": delays, "lines": dict(lines)}
+    return panels
+
+
+def plot_delay(runs: list[dict], path: str | Path) -> Path:
+    """SR_e2e against the inference delay, one panel per (env, disturbances, jaw hold), one line
+    per strategy (each fixed horizon, TDHD, the other strategies; a strategy's colour is the same
+    in every panel); Wilson 95% bars."""
+    panels = delay_panels(runs)
+    if not panels:
+        raise ValueError("no evaluation runs to plot.")
+    styles = _styles([r for p in panels.values() for points in p["lines"].values() for r in points.values()])
+    fig, axes = _figure(len(panels))
+    for ax, (title, panel) in zip(axes[0], panels.items()):
+        delays = panel["delays"]
+        for i, (name, points) in enumerate(sorted(panel["lines"].items())):
             xs = sorted(points)
             style = styles[name]
             ax.plot([x + 0.03 * i for x in xs], [100 * points[x]["rates"]["e2e"]["value"] for x in xs], "-",
@@ -77,8 +92,7 @@ def plot_delay(runs: list[dict], path: str | Path) -> Path:
                 ax.errorbar([x + 0.03 * i], [100 * points[x]["rates"]["e2e"]["value"]],
                             yerr=error_bar(points[x]["rates"]["e2e"]), capsize=2, ls="none", color=style["color"])
         ax.set_xticks(range(len(delays)), [d or "hold d=1" for d in delays])
-        ax.set(title=f"{env}, {disturbances or 'no disturbances'}", xlabel="inference delay (latency model)",
-               ylabel="SR_e2e (%)", ylim=(-3, 103))
+        ax.set(title=title, xlabel="inference delay (latency model)", ylabel="SR_e2e (%)", ylim=(-3, 103))
         ax.legend(fontsize=6)
     return save_png(fig, path)
 

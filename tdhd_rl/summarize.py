@@ -169,6 +169,8 @@ def load_runs(root: str | Path | list) -> list[dict]:
         runs.append({
             "env": env, "checkpoint": checkpoint, "strategy": strategy, "latency": latency, "runs": len(ms),
             "delay": _latency({**ms[0], "rtc": {"enabled": False}}), "rtc": bool((ms[0].get("rtc") or {}).get("enabled")),
+            # the latency model alone (no RTC, no jaw hold) and the jaw hold, for plots against the delay
+            "latency_model": _delay({**ms[0], "rtc": {"enabled": False}}), "jaw_hold": int(ms[0].get("jaw_hold") or 0),
             "disturbances": disturbances, "split": split,
             "disturbance_values": ms[0].get("disturbances") or {},  # the same in every run of the cell
             "dirs": [m["dir"] for m in ms],  # the run folders pooled (episodes.csv, chunks.csv, ...)

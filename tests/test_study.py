@@ -125,6 +125,26 @@ def test_summarize_picks_s_best_on_the_calibration_seeds_per_condition(tmp_path)
     assert table_one.count("fixed s=5") == 1 and Rate(80, 100).value == 0.8
 
 
+def test_the_delay_plot_keeps_runs_with_the_closures_held(tmp_path):
+    """Cells run with ``jaw_hold`` (their delay label reads "hold d=3, jaw hold 6") are plotted
+    against their latency model, in a panel of their own, not dropped from an empty figure."""
+    from tdhd_rl.study import delay_panels
+    from tdhd_rl.summarize import load_runs
+
+    for name, latency, hold, jaw in [("d0", "hold", 0, 6), ("h3", "hold", 3, 6), ("c3", "concurrent", 3, 6),
+                                     ("plain", "hold", 3, 0)]:
+        _cell(tmp_path / name, 25, 90, 100)
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        m.update(latency=latency, hold_steps=hold, jaw_hold=jaw)
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    panels = delay_panels(load_runs([tmp_path]))
+    assert set(panels) == {"needle, disturbances eval, jaw hold 6", "needle, disturbances eval"}
+    held = panels["needle, disturbances eval, jaw hold 6"]
+    assert held["delays"] == ["hold d=0", "hold d=3", "concurrent d=3"]
+    assert sorted(held["lines"]["fixed s=25"]) == [0, 1, 2]
+    assert panels["needle, disturbances eval"]["delays"] == ["hold d=3"]
+
+
 def test_a_plot_legend_names_the_strategy_not_its_parameters():
     from tdhd_rl.summarize import strategy_label
 
