@@ -8,7 +8,7 @@ per cell, from one machine or several) and writes into ``--out-dir``:
   evaluation seeds; the paper's choice on the reported trials beside it);
 - ``pareto.png``: SR_e2e against policy calls per episode, a panel per condition
   (:func:`tdhd_rl.summarize.plot_pareto`);
-- ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent), a panel per
+- ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent, then any other), a panel per
   disturbance setting (and jaw hold, where the closures were held), a line per strategy;
 - ``level.png`` (with ``--level <disturbance>``): SR_e2e against that disturbance's level;
 - ``events.png``: TDHD's executed length and divergence around each stage's contact event
@@ -54,7 +54,8 @@ def _styles(runs: list[dict]) -> dict:
 def delay_panels(runs: list[dict]) -> dict[str, dict]:
     """The evaluation runs of :func:`plot_delay` by panel: ``{title: {"delays": [latency model,
     ...], "lines": {strategy: {x: run}}}}``, a panel per (env, disturbances, jaw hold), x the
-    index of the run's latency model (:data:`DELAYS` order) in the panel's ``delays``."""
+    index of the run's latency model in the panel's ``delays`` (:data:`DELAYS` order, any other
+    latency model after them in the order the runs give)."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
     groups = defaultdict(list)
     for r in evaluation:
@@ -63,11 +64,11 @@ def delay_panels(runs: list[dict]) -> dict[str, dict]:
         groups[title].append(r)
     panels = {}
     for title, panel in groups.items():
-        delays = [d for d in DELAYS if any(r["latency_model"] == d for r in panel)]
+        seen = list(dict.fromkeys(r["latency_model"] for r in panel))
+        delays = [d for d in DELAYS if d in seen] + [d for d in seen if d not in DELAYS]
         lines = defaultdict(dict)
         for r in panel:
-            if r["latency_model"] in delays:
-                lines[strategy_label(r)][delays.index(r["latency_model"])] = r
+            lines[strategy_label(r)][delays.index(r["latency_model"])] = r
         panels[title] = {"delays": delays, "lines": dict(lines)}
     return panels
 
@@ -79,7 +80,7 @@ def plot_delay(runs: list[dict], path: str | Path) -> Path:
     panels = delay_panels(runs)
     if not panels:
         raise ValueError("no evaluation runs to plot.")
-    styles = _styles([r for p in panels.values() for points in p["lines"].values() for r in points.values()])
+    styles = _styles([r for r in runs if r["split"] == "evaluation"])
     fig, axes = _figure(len(panels))
     for ax, (title, panel) in zip(axes[0], panels.items()):
         delays = panel["delays"]

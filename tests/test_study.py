@@ -145,6 +145,22 @@ def test_the_delay_plot_keeps_runs_with_the_closures_held(tmp_path):
     assert panels["needle, disturbances eval"]["delays"] == ["hold d=3"]
 
 
+def test_the_delay_plot_keeps_latency_models_outside_the_study_grid(tmp_path):
+    """A run under a latency model the study does not sweep (concurrent d = 1) is placed after
+    the study's own, not dropped."""
+    from tdhd_rl.study import delay_panels
+    from tdhd_rl.summarize import load_runs
+
+    for name, latency, hold in [("c1", "concurrent", 1), ("h3", "hold", 3)]:
+        _cell(tmp_path / name, 25, 90, 100)
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        m.update(latency=latency, hold_steps=hold)
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    panel = delay_panels(load_runs([tmp_path]))["needle, disturbances eval"]
+    assert panel["delays"] == ["hold d=3", "concurrent d=1"]
+    assert sorted(panel["lines"]["fixed s=25"]) == [0, 1]
+
+
 def test_a_plot_legend_names_the_strategy_not_its_parameters():
     from tdhd_rl.summarize import strategy_label
 
