@@ -183,6 +183,7 @@ def test_study_configs_compose(suite):
 
     experiments = sorted(p.stem for p in (CONF / "experiment").glob(f"study_{suite}*.yaml"))
     assert f"study_{suite}" in experiments and f"study_{suite}_calibration" in experiments
+    seeds = {"evaluation": [], "calibration": []}
     for name in experiments:
         with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
             cfg = compose(config_name="evaluate", overrides=[f"+experiment={name}"], return_hydra_config=True)
@@ -195,8 +196,14 @@ def test_study_configs_compose(suite):
         for option in str(params["+disturbances"]).split(","):
             assert (CONF / "disturbances" / f"{option}.yaml").exists(), (name, option)
         assert cfg.split == ("calibration" if name.endswith("_calibration") else "evaluation")
-        assert cfg.seed != 1000 if cfg.split == "calibration" else cfg.seed == 1000
+        # the evaluation seeds are 1000 onwards, a repeat's its own range (another evaluation split)
+        assert (cfg.seed != 1000) if cfg.split == "calibration" or name.endswith("_repeat") else cfg.seed == 1000, name
         assert cfg.episodes >= (100 if name in (f"study_{suite}", f"study_{suite}_calibration") else 50)
+        seeds[cfg.split].append((name, range(cfg.seed, cfg.seed + cfg.episodes + cfg.num_envs)))
+    # no trial of an evaluation split is one s_best or a threshold was chosen on
+    for name, reported in seeds["evaluation"]:
+        for other, chosen in seeds["calibration"]:
+            assert not set(reported) & set(chosen), (name, other)
 
 
 # -- plots --------------------------------------------------------------------------------------------
