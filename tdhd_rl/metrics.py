@@ -7,7 +7,8 @@ With stage successes ``S_1 .. S_n`` per trial (in order; e.g. reach, pick, regra
 - conditional rates ``P(S_k | S_1 and ... and S_{k-1})`` for ``k >= 2`` (the paper's
   ``SR_Pick|Reach`` and ``SR_Regrasp|Reach&Pick``).
 
-And what execution costs beside success: :func:`switch_jerk`, the jerk of the commanded
+Between runs: :func:`fisher_exact_p` for one difference of rates, :func:`holm_adjust` for a
+family of them. And what execution costs beside success: :func:`switch_jerk`, the jerk of the commanded
 positions where one chunk hands over to the next against elsewhere.
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Rate", "fisher_exact_p", "hierarchical_rates", "switch_jerk", "wilson_interval"]
+__all__ = ["Rate", "fisher_exact_p", "hierarchical_rates", "holm_adjust", "switch_jerk", "wilson_interval"]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -51,6 +52,22 @@ def fisher_exact_p(successes_a: int, trials_a: int, successes_b: int, trials_b: 
 
     observed = prob(successes_a)
     return min(1.0, sum(p for p in map(prob, range(lo, hi + 1)) if p <= observed * (1 + 1e-7)))
+
+
+def holm_adjust(pvalues) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (Holm 1979), in their order: the
+    ``i``-th smallest of ``m`` becomes ``max_{j <= i} min(1, (m - j + 1) p_(j))``. Rejecting where
+    the adjusted value is below alpha keeps the chance of any false rejection in the family at
+    most alpha, whatever the tests' dependence."""
+    ps = [float(p) for p in pvalues]
+    for i, p in enumerate(ps):
+        if not 0.0 <= p <= 1.0:  # also NaN
+            raise ValueError(f"p-value {i} must be in [0, 1], got {p}.")
+    m, out, running = len(ps), [0.0] * len(ps), 0.0
+    for rank, i in enumerate(sorted(range(m), key=ps.__getitem__)):
+        running = max(running, min(1.0, (m - rank) * ps[i]))
+        out[i] = running
+    return out
 
 
 @dataclass(frozen=True)

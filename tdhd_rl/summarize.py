@@ -17,7 +17,10 @@ adding their successes and trials. Writes Markdown:
   (``split=calibration``: other seeds) where there are any, reported on the evaluation trials,
   with the best on the evaluation trials themselves (the paper's choice) beside it, labelled;
   without calibration runs, the best on the evaluation trials;
-- the full list of runs, with mean executed lengths.
+- the full list of runs, with mean executed lengths;
+- every strategy but the plain fixed horizons against its s_best (:func:`comparisons`), the
+  smallest p first, with Holm's adjustment over all of these comparisons: the report's family of
+  tests, so that one small p among many is read as such.
 
 Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
 ``s`` or ``s_max``) is read from the config it ran with: the ``strategy_config`` that
@@ -32,9 +35,9 @@ from collections import defaultdict
 from pathlib import Path
 
 from tdhd_rl._io import atomic_path, write_text_atomic
-from tdhd_rl.metrics import Rate, fisher_exact_p
+from tdhd_rl.metrics import Rate, fisher_exact_p, holm_adjust
 
-__all__ = ["error_bar", "load_runs", "plot_pareto", "plot_sweep", "save_png", "strategy_label", "summarize"]
+__all__ = ["comparisons", "error_bar", "load_runs", "plot_pareto", "plot_sweep", "save_png", "strategy_label", "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -234,6 +237,62 @@ def _number(value, fmt: str) -> str:
     return "-" if value is None else format(value, fmt)
 
 
+def _s_best(ck: list[dict], calibration: list[dict], stages: list[str]) -> tuple[dict | None, dict | None, bool]:
+    """``(s_best, the best fixed horizon on ck's own trials, whether s_best was chosen on the
+    calibration runs)`` for one checkpoint under one condition: s_best is ``ck``'s run of the
+    fixed horizon best on ``calibration`` where there are calibration runs (None if ``ck`` has no
+    run of it), else the best on ``ck``'s own trials."""
+    on_trials, chosen = _best_fixed(ck, stages), _best_fixed(calibration, stages)
+    if chosen is None:
+        return on_trials, on_trials, False
+    best = next((r for r in ck if _fixed_s(r) == _fixed_s(chosen) and not r.get("rtc")), None)
+    return best, on_trials, True
+
+
+def _calibration_for(everything: list[dict], run: dict) -> list[dict]:
+    """The calibration runs of ``run``'s env, checkpoint and condition."""
+    return [r for r in everything if r["split"] == "calibration" and r["env"] == run["env"]
+            and r["checkpoint"] == run["checkpoint"] and _condition(r) == _condition(run)]
+
+
+def comparisons(runs: list[dict]) -> list[dict]:
+    """Every strategy but the plain fixed horizons (TDHD, the gates, temporal ensembling, the
+    real-time chunking rows) against s_best of its checkpoint and condition (:func:`_s_best`,
+    on the evaluation trials), among :func:`load_runs`'s ``runs``: ``{"run", "s_best",
+    "calibrated", "p", "p_holm"}`` per comparison, ``p`` Fisher's exact test of SR_e2e and
+    ``p_holm`` Holm's adjustment over every comparison returned (the family the report makes)."""
+    evaluation = [r for r in runs if r["split"] == "evaluation"]
+    out = []
+    for env in dict.fromkeys(r["env"] for r in evaluation):
+        stages, _ = _stage_names([r for r in runs if r["env"] == env])
+        for cell in dict.fromkeys((r["checkpoint"], _condition(r)) for r in evaluation if r["env"] == env):
+            ck = [r for r in evaluation if r["env"] == env and (r["checkpoint"], _condition(r)) == cell]
+            best, _, calibrated = _s_best(ck, _calibration_for(runs, ck[0]), stages)
+            for run in ck:
+                if best is None or (_fixed_s(run) is not None and not run.get("rtc")):
+                    continue
+                a, b = run["rates"]["e2e"], best["rates"]["e2e"]
+                if a["trials"] and b["trials"]:
+                    out.append({"run": run, "s_best": best, "calibrated": calibrated,
+                                "p": fisher_exact_p(a["successes"], a["trials"], b["successes"], b["trials"])})
+    for row, adjusted in zip(out, holm_adjust([row["p"] for row in out])):
+        row["p_holm"] = adjusted
+    return out
+
+
+def _comparison_table(rows: list[dict]) -> list[str]:
+    """:func:`comparisons`' rows as Markdown, the smallest p first."""
+    lines = [f"### Every strategy against s_best: Fisher's exact p of SR_e2e, and Holm's adjustment over these "
+             f"{len(rows)} comparisons", ""]
+    return lines + _table(
+        ["env", "checkpoint", "condition", "strategy", "SR_e2e", "s_best", "s_best's SR_e2e", "p", "p (Holm)"], [
+            [r["run"]["env"], r["run"]["checkpoint"], _condition(r["run"]) or "-", strategy_label(r["run"]),
+             _cell(r["run"]["rates"]["e2e"]),
+             f"s={_fixed_s(r['s_best'])} ({'calibration seeds' if r['calibrated'] else 'these trials'})",
+             _cell(r["s_best"]["rates"]["e2e"]), f"{r['p']:.2g}", f"{r['p_holm']:.2g}"]
+            for r in sorted(rows, key=lambda r: r["p"])]) + [""]
+
+
 def _table_two(ck: list[dict], calibration: list[dict], stages: list[str]) -> list[list[str]]:
     """Table II's rows for one checkpoint under one condition: Fixed s_max, Fixed s_best, TDHD,
     the other strategies, each with SR_e2e's p against s_best and the costs of execution.
@@ -243,12 +302,9 @@ def _table_two(ck: list[dict], calibration: list[dict], stages: list[str]) -> li
     ``ck``'s own trials (the paper's choice) is shown beside it, labelled."""
     tdhd = [r for r in ck if _is_tdhd(r)]
     s_max = int(tdhd[0]["strategy_config"]["s_max"]) if tdhd else max((_fixed_s(r) or 0) for r in ck)
-    on_trials = _best_fixed(ck, stages)
-    chosen = _best_fixed(calibration, stages)
-    best = on_trials
+    best, on_trials, calibrated = _s_best(ck, calibration, stages)
     named = [(r, f"Fixed s_max (s={s_max})") for r in ck if _fixed_s(r) == s_max and not r.get("rtc")]
-    if chosen is not None:
-        best = next((r for r in ck if _fixed_s(r) == _fixed_s(chosen) and not r.get("rtc")), None)
+    if calibrated:
         if best is not None:
             named.append((best, f"Fixed s_best (s={_fixed_s(best)}, chosen on the calibration seeds)"))
         if on_trials is not None:
@@ -287,8 +343,7 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
         for checkpoint in dict.fromkeys(r["checkpoint"] for r in env_runs):
             for condition in dict.fromkeys(_condition(r) for r in env_runs if r["checkpoint"] == checkpoint):
                 ck = [r for r in env_runs if r["checkpoint"] == checkpoint and _condition(r) == condition]
-                calibration = [r for r in everything if r["split"] == "calibration" and r["env"] == env
-                               and r["checkpoint"] == checkpoint and _condition(r) == condition]
+                calibration = _calibration_for(everything, ck[0])
                 where = f", {condition}" if condition else ""
                 out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}){where} (%)", ""]
                 out += _table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)", "chunks per episode",
@@ -305,6 +360,9 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
              f"{_number(r.get('jerk_at_switch'), '.0f')} / {_number(r.get('jerk_elsewhere'), '.0f')}"]
             for r in everything if r["env"] == env
         ]) + [""]
+    rows = comparisons(everything)
+    if rows:
+        out += _comparison_table(rows)
     return "\n".join(out)
 
 

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from tdhd_rl.metrics import fisher_exact_p, hierarchical_rates, wilson_interval
+from tdhd_rl.metrics import fisher_exact_p, hierarchical_rates, holm_adjust, wilson_interval
 from tests.test_policy import TOKENIZER
 
 STAGES = ("reach", "pick", "regrasp")
@@ -30,6 +30,15 @@ def test_fisher_exact_p_known_values():
     assert fisher_exact_p(0, 0, 0, 0) == 1.0
     with pytest.raises(ValueError, match="run b: need 0 <= successes <= trials, got 5 of 4"):
         fisher_exact_p(1, 2, 5, 4)
+
+
+def test_holm_adjust_known_values():
+    # m = 4: sorted 0.005, 0.01, 0.03, 0.04 -> 4 x 0.005, 3 x 0.01, 2 x 0.03, max(0.06, 1 x 0.04), in the input's order
+    assert holm_adjust([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm_adjust([0.2, 0.5]) == pytest.approx([0.4, 0.5]) and holm_adjust([0.9, 0.8]) == [1.0, 1.0]
+    assert holm_adjust([0.02]) == [0.02] and holm_adjust([]) == []
+    with pytest.raises(ValueError, match="p-value 1 must be in \\[0, 1\\], got nan"):
+        holm_adjust([0.1, float("nan")])
 
 
 def test_hierarchical_rates_follow_the_paper():

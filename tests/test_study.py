@@ -125,6 +125,31 @@ def test_summarize_picks_s_best_on_the_calibration_seeds_per_condition(tmp_path)
     assert table_one.count("fixed s=5") == 1 and Rate(80, 100).value == 0.8
 
 
+def test_every_strategy_is_tested_against_its_s_best_with_holms_adjustment(tmp_path):
+    """One row per strategy other than the plain fixed horizons, against the s_best of its own
+    condition (chosen on the calibration seeds where there are any), Holm-adjusted over them all."""
+    from tdhd_rl.metrics import fisher_exact_p, holm_adjust
+    from tdhd_rl.summarize import comparisons, load_runs, summarize
+
+    _cell(tmp_path / "e5", 5, 60, 100)
+    _cell(tmp_path / "e25", 25, 70, 100)
+    _cell(tmp_path / "tdhd", None, 85, 100, tdhd=True)
+    _cell(tmp_path / "c5", 5, 80, 100, split="calibration")  # s_best = s = 5 (60 on the reported trials)
+    _cell(tmp_path / "c25", 25, 50, 100, split="calibration")
+    _cell(tmp_path / "n25", 25, 90, 100, disturbances="none")  # no calibration runs: s_best on its trials
+    _cell(tmp_path / "n10", 10, 80, 100, disturbances="none")
+    _cell(tmp_path / "ntdhd", None, 91, 100, disturbances="none", tdhd=True)
+    rows = comparisons(load_runs([tmp_path]))
+    assert [(r["s_best"]["strategy"], r["calibrated"]) for r in rows] == [("FixedHorizon(s=25)", False),
+                                                                        ("FixedHorizon(s=5)", True)]
+    raw = [fisher_exact_p(91, 100, 90, 100), fisher_exact_p(85, 100, 60, 100)]
+    assert [r["p"] for r in rows] == pytest.approx(raw)
+    assert [r["p_holm"] for r in rows] == pytest.approx(holm_adjust(raw)) and rows[1]["p_holm"] == pytest.approx(2 * raw[1])
+    table = summarize([tmp_path])
+    assert "Holm's adjustment over these 2 comparisons" in table
+    assert f"| s=5 (calibration seeds) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
+
+
 def test_the_delay_plot_keeps_runs_with_the_closures_held(tmp_path):
     """Cells run with ``jaw_hold`` (their delay label reads "hold d=3, jaw hold 6") are plotted
     against their latency model, in a panel of their own, not dropped from an empty figure."""
