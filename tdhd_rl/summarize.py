@@ -259,7 +259,7 @@ def comparisons(runs: list[dict]) -> list[dict]:
     """Every strategy but the plain fixed horizons (TDHD, the gates, temporal ensembling, the
     real-time chunking rows) against s_best of its checkpoint and condition (:func:`_s_best`,
     on the evaluation trials), among :func:`load_runs`'s ``runs``: ``{"run", "s_best",
-    "calibrated", "p", "p_holm"}`` per comparison, ``p`` Fisher's exact test of SR_e2e and
+    "calibrated", "fixed_runs" (how many fixed horizons the condition ran), "p", "p_holm"}`` per comparison, ``p`` Fisher's exact test of SR_e2e and
     ``p_holm`` Holm's adjustment over every comparison returned (the family the report makes)."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
     out = []
@@ -268,16 +268,24 @@ def comparisons(runs: list[dict]) -> list[dict]:
         for cell in dict.fromkeys((r["checkpoint"], _condition(r)) for r in evaluation if r["env"] == env):
             ck = [r for r in evaluation if r["env"] == env and (r["checkpoint"], _condition(r)) == cell]
             best, _, calibrated = _s_best(ck, _calibration_for(runs, ck[0]), stages)
+            fixed = sum(_fixed_s(r) is not None and not r.get("rtc") for r in ck)  # the horizons it was chosen among
             for run in ck:
                 if best is None or (_fixed_s(run) is not None and not run.get("rtc")):
                     continue
                 a, b = run["rates"]["e2e"], best["rates"]["e2e"]
                 if a["trials"] and b["trials"]:
-                    out.append({"run": run, "s_best": best, "calibrated": calibrated,
+                    out.append({"run": run, "s_best": best, "calibrated": calibrated, "fixed_runs": fixed,
                                 "p": fisher_exact_p(a["successes"], a["trials"], b["successes"], b["trials"])})
     for row, adjusted in zip(out, holm_adjust([row["p"] for row in out])):
         row["p_holm"] = adjusted
     return out
+
+
+def _chosen(row: dict) -> str:
+    """How a :func:`comparisons` row's s_best was chosen."""
+    if row["calibrated"]:
+        return "calibration seeds"
+    return "the one fixed horizon run" if row["fixed_runs"] == 1 else f"best of {row['fixed_runs']} on these trials"
 
 
 def _comparison_table(rows: list[dict]) -> list[str]:
@@ -288,7 +296,7 @@ def _comparison_table(rows: list[dict]) -> list[str]:
         ["env", "checkpoint", "condition", "strategy", "SR_e2e", "s_best", "s_best's SR_e2e", "p", "p (Holm)"], [
             [r["run"]["env"], r["run"]["checkpoint"], _condition(r["run"]) or "-", strategy_label(r["run"]),
              _cell(r["run"]["rates"]["e2e"]),
-             f"s={_fixed_s(r['s_best'])} ({'calibration seeds' if r['calibrated'] else 'these trials'})",
+             f"s={_fixed_s(r['s_best'])} ({_chosen(r)})",
              _cell(r["s_best"]["rates"]["e2e"]), f"{r['p']:.2g}", f"{r['p_holm']:.2g}"]
             for r in sorted(rows, key=lambda r: r["p"])]) + [""]
 

@@ -146,7 +146,7 @@ def test_every_strategy_is_tested_against_its_s_best_with_holms_adjustment(tmp_p
     assert [r["p"] for r in rows] == pytest.approx(raw)
     assert [r["p_holm"] for r in rows] == pytest.approx(holm_adjust(raw)) and rows[1]["p_holm"] == pytest.approx(2 * raw[1])
     table = summarize([tmp_path])
-    assert "Holm's adjustment over these 2 comparisons" in table
+    assert "Holm's adjustment over these 2 comparisons" in table and "| s=25 (best of 2 on these trials) |" in table
     assert f"| s=5 (calibration seeds) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
 
 
