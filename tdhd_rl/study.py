@@ -5,7 +5,8 @@ per cell, from one machine or several) and writes into ``--out-dir``:
 
 - ``tables.md``: :func:`tdhd_rl.summarize.summarize`'s Table I and one Table II per
   checkpoint and condition (s_best chosen on the calibration seeds, reported on the
-  evaluation seeds; the paper's choice on the reported trials beside it);
+  evaluation seeds; the paper's choice on the reported trials beside it), and every strategy
+  against its s_best with Holm's adjustment over the report's comparisons;
 - ``pareto.png``: SR_e2e against policy calls per episode, a panel per condition
   (:func:`tdhd_rl.summarize.plot_pareto`);
 - ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent, then any other), a panel per
