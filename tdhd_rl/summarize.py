@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -482,12 +483,28 @@ def plot_pareto(root: str | Path | list, path: str | Path, runs: list[dict] | No
         ax.set(title=f"{env} - {Path(checkpoint).name}" + (f"\n{condition}" if condition else ""),
                xlabel="policy calls per episode (chunks, log scale)",
                ylabel="SR_e2e (%)", ylim=(-3, 103), xscale="log")
-        ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator([5, 10, 20, 50, 100, 200, 500]))
+        ticks, limits = _log_axis(*ax.get_xlim())
+        ax.set_xlim(*limits)
+        ax.xaxis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
         ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.plot([], [], "o-", color="C0", label="fixed s")
         ax.legend(fontsize=7)
     return save_png(fig, path)
+
+
+def _log_axis(lo: float, hi: float) -> tuple[list[float], tuple[float, float]]:
+    """Ticks and limits for a log axis over ``[lo, hi]``: the 1-2-5 steps of each decade, or
+    every integer multiple of the decade where fewer than two of those fall inside (a narrow
+    panel), and where even those do not, the limits widened to the multiples around it."""
+    decades = range(math.floor(math.log10(max(lo, 1e-9))), math.ceil(math.log10(max(hi, 1e-9))) + 1)
+    for steps in ((1, 2, 5), range(1, 10)):
+        candidates = sorted(m * 10.0 ** d for d in decades for m in steps)
+        inside = [c for c in candidates if lo <= c <= hi]
+        if len(inside) >= 2:
+            return inside, (lo, hi)
+    below, above = max(c for c in candidates if c <= lo), min(c for c in candidates if c >= hi)
+    return [c for c in candidates if below <= c <= above], (below, above)
 
 
 def main(argv=None) -> None:

@@ -150,6 +150,29 @@ def test_every_strategy_is_tested_against_its_s_best_with_holms_adjustment(tmp_p
     assert f"| s=5 (calibration seeds) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
 
 
+def test_every_pareto_panel_labels_its_policy_call_axis(tmp_path, monkeypatch):
+    """A panel whose points span less than one of the 1-2-5 steps (21-40 policy calls) still has
+    labelled ticks on its log axis."""
+    from tdhd_rl import summarize
+
+    for name, s, replans in (("a", 15, 34.4), ("b", 20, 26.2)):
+        _cell(tmp_path / name, s, 30, 100)
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        m["replans_per_episode"] = replans
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    _cell(tmp_path / "wide5", 5, 30, 100, disturbances="none")  # 20 policy calls ...
+    _cell(tmp_path / "wide25", 25, 30, 100, disturbances="none")  # ... and 4
+    figures = []
+    monkeypatch.setattr(summarize, "save_png", lambda fig, path: figures.append(fig) or path)
+    summarize.plot_pareto([tmp_path], tmp_path / "pareto.png")
+    for ax in (a for a in figures[0].axes if a.get_visible()):
+        lo, hi = ax.get_xlim()
+        ticks = [t for t in ax.xaxis.get_majorticklocs() if lo <= t <= hi]
+        assert len(ticks) >= 2, (ax.get_title(), (lo, hi), ticks)
+        figures[0].canvas.draw()
+        assert all(label.get_text() for label in ax.get_xticklabels() if lo <= label.get_position()[0] <= hi)
+
+
 def test_the_delay_plot_keeps_runs_with_the_closures_held(tmp_path):
     """Cells run with ``jaw_hold`` (their delay label reads "hold d=3, jaw hold 6") are plotted
     against their latency model, in a panel of their own, not dropped from an empty figure."""
