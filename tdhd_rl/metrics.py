@@ -8,8 +8,8 @@ With stage successes ``S_1 .. S_n`` per trial (in order; e.g. reach, pick, regra
   ``SR_Pick|Reach`` and ``SR_Regrasp|Reach&Pick``).
 
 Between runs: :func:`fisher_exact_p` for one difference of rates, :func:`holm_adjust` for a
-family of them. And what execution costs beside success: :func:`switch_jerk`, the jerk of the commanded
-positions where one chunk hands over to the next against elsewhere.
+family of them. And what execution costs beside success: :func:`switch_jerk`, the jerk of the
+commanded positions where one chunk hands over to the next against elsewhere.
 """
 from __future__ import annotations
 

@@ -259,9 +259,10 @@ def _calibration_for(everything: list[dict], run: dict) -> list[dict]:
 def comparisons(runs: list[dict]) -> list[dict]:
     """Every strategy but the plain fixed horizons (TDHD, the gates, temporal ensembling, the
     real-time chunking rows) against s_best of its checkpoint and condition (:func:`_s_best`,
-    on the evaluation trials), among :func:`load_runs`'s ``runs``: ``{"run", "s_best",
-    "calibrated", "fixed_runs" (how many fixed horizons the condition ran), "p", "p_holm"}`` per comparison, ``p`` Fisher's exact test of SR_e2e and
-    ``p_holm`` Holm's adjustment over every comparison returned (the family the report makes)."""
+    on the evaluation trials), among :func:`load_runs`'s ``runs``. One dict per comparison:
+    ``run``, ``s_best``, ``calibrated`` (whether s_best was chosen on calibration runs),
+    ``fixed_runs`` (how many fixed horizons the condition ran), ``p`` (Fisher's exact test of
+    SR_e2e) and ``p_holm`` (Holm's adjustment over every comparison returned: the report's family)."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
     out = []
     for env in dict.fromkeys(r["env"] for r in evaluation):
