@@ -165,11 +165,11 @@ def test_every_pareto_panel_labels_its_policy_call_axis(tmp_path, monkeypatch):
     figures = []
     monkeypatch.setattr(summarize, "save_png", lambda fig, path: figures.append(fig) or path)
     summarize.plot_pareto([tmp_path], tmp_path / "pareto.png")
+    figures[0].canvas.draw()  # the tick labels are set at draw time
     for ax in (a for a in figures[0].axes if a.get_visible()):
         lo, hi = ax.get_xlim()
         ticks = [t for t in ax.xaxis.get_majorticklocs() if lo <= t <= hi]
         assert len(ticks) >= 2, (ax.get_title(), (lo, hi), ticks)
-        figures[0].canvas.draw()
         assert all(label.get_text() for label in ax.get_xticklabels() if lo <= label.get_position()[0] <= hi)
 
 
@@ -247,6 +247,7 @@ def test_study_configs_compose(suite):
         # the evaluation seeds are 1000 onwards, a repeat's its own range (another evaluation split)
         assert (cfg.seed != 1000) if cfg.split == "calibration" or name.endswith("_repeat") else cfg.seed == 1000, name
         assert cfg.episodes >= (100 if name in (f"study_{suite}", f"study_{suite}_calibration") else 50)
+        # each env is seeded once (seed + i); the range up to seed + episodes stays clear of it either way
         seeds[cfg.split].append((name, range(cfg.seed, cfg.seed + cfg.episodes + cfg.num_envs)))
     # no trial of an evaluation split is one s_best or a threshold was chosen on
     for name, reported in seeds["evaluation"]:
