@@ -19,6 +19,7 @@ import functools
 import hashlib
 import json
 import logging
+import time
 from pathlib import Path
 
 import hydra
@@ -262,6 +263,7 @@ def evaluate(cfg, policy=None) -> dict:
         if done is not None:
             log.info("%s: this cell has finished, kept (resume=false re-runs it)", Path(cfg["out_dir"]) / "metrics.json")
             return done
+    started = time.perf_counter()
     torch.set_num_threads(int(cfg["threads"]))
     policy = (load_policy(cfg["checkpoint"]) if policy is None else policy).eval().to(cfg["device"])
     if cfg.get("compile"):
@@ -306,7 +308,8 @@ def evaluate(cfg, policy=None) -> dict:
     bar.close()
     held = jaw_hold_report(collector)
     shutdown(collector)
-    costs = {"jaw_hold_report": held,
+    costs = {"wall_s": round(time.perf_counter() - started, 1),  # the cell's wall time as it ran (tdhd_rl.protocol)
+             "jaw_hold_report": held,
              "jerk": {k: (float(np.mean(np.concatenate(v))) if v and np.concatenate(v).size else None)
                       for k, v in jerk.items()},
              "clamped_steps_per_episode": {f: float(np.mean([c.get(f, 0) for c in clamps]))

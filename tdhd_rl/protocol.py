@@ -1,0 +1,206 @@
+"""A sweep's cells: which have finished, which were started and not finished, which are still to
+run, and what the rest costs on this machine.
+
+    python -m tdhd_rl.protocol +experiment=study_tissue_image
+    python -m tdhd_rl.protocol +experiment=study_needle +delay=hold_d3 strategy=fixed_s5,tdhd_needle_state
+
+The overrides are ``tdhd_rl.evaluate``'s: the sweep is expanded as Hydra's basic sweeper expands
+it (the experiment's ``hydra.sweeper.params``, then the command line's), each job's folder is
+``hydra.sweep.dir`` / ``hydra.sweep.subdir`` as Hydra names it, and a folder counts as finished
+only where its metrics.json is a finished run of the job's cell (:func:`tdhd_rl.evaluate.finished`:
+the checkpoint's content, the env, the strategy, the seeds...). A finished cell's wall time is its
+metrics' ``wall_s``; cells run before that was recorded give the time from their ``.hydra`` folder
+to their metrics.json, and say so. The time left is each missing cell's strategy's median wall
+time here (the median of every finished cell where that strategy has none), as one job.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import OmegaConf, open_dict
+
+from tdhd_rl.evaluate import finished, run_cell, validate
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+COLUMN = "strategy"  # the tables' columns: one per strategy swept; the other swept keys are the rows
+STATES = ("finished", "started", "missing", "another cell")
+
+
+@dataclass
+class Cell:
+    """One job of the sweep."""
+    overrides: list[str]  # the job's overrides as the sweeper hands them to the launcher
+    out_dir: Path
+    state: str  # one of STATES
+    metrics: dict | None = None  # a finished cell's metrics.json
+    wall_s: float | None = None
+    wall_from_files: bool = False  # wall_s from the folder's file times (runs before metrics' wall_s)
+    note: str = ""  # why a cell is "another cell"
+
+    def value(self, key: str) -> str | None:
+        """The job's override of ``key`` (``strategy``, ``+delay``...), or None."""
+        for o in self.overrides:
+            k, _, v = o.partition("=")
+            if k == key:
+                return v
+        return None
+
+
+def _is_hydra(override: str) -> bool:
+    key = override.lstrip("+~").partition("=")[0]
+    return key == "hydra" or key.startswith(("hydra.", "hydra/"))
+
+
+def jobs(overrides: list[str]) -> list[list[str]]:
+    """The sweep's jobs: each one's overrides, as ``BasicSweeper.sweep`` makes them (the config's
+    ``hydra.sweeper.params`` first, the command line's task overrides after, so these win)."""
+    parser = OverridesParser.create()
+    fixed = [o.input_line for o in parser.parse_overrides(list(overrides)) if not o.is_sweep_override()]
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):  # the sweep's master config
+        cfg = compose(config_name="evaluate", overrides=fixed, return_hydra_config=True)
+    params = [f"{k}={v}" for k, v in (cfg.hydra.sweeper.get("params") or {}).items()]
+    parsed = parser.parse_overrides(params + [o for o in overrides if not _is_hydra(o)])
+    return BasicSweeper.split_arguments(parsed, None)[0]
+
+
+def _wall(out_dir: Path, metrics: dict) -> tuple[float | None, bool]:
+    if metrics.get("wall_s") is not None:
+        return float(metrics["wall_s"]), False
+    start = out_dir / ".hydra" / "config.yaml"  # Hydra writes it as the job starts
+    if start.exists():
+        return (out_dir / "metrics.json").stat().st_mtime - start.stat().st_mtime, True
+    return None, False
+
+
+def cells(overrides: list[str]) -> list[Cell]:
+    """Every job of the sweep ``overrides`` describes, with its state on disk."""
+    hydra_overrides = [o for o in overrides if _is_hydra(o)]
+    out, previous = [], HydraConfig.instance().cfg
+    try:
+        for job in jobs(overrides):
+            with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+                cfg = compose(config_name="evaluate", overrides=hydra_overrides + job, return_hydra_config=True)
+            sweep_dir = OmegaConf.to_container(cfg.hydra.sweep, resolve=False)["dir"]
+            if "${now:" in str(sweep_dir):
+                raise ValueError(f"hydra.sweep.dir is {sweep_dir!r}, a new folder each run: name the sweep's folder "
+                                 "(an experiment's hydra.sweep.dir, or hydra.sweep.dir=... on the command line).")
+            HydraConfig.instance().set_config(cfg)  # resolves ${hydra:job.override_dirname} in the subdir
+            folder = Path(cfg.hydra.sweep.dir) / str(cfg.hydra.sweep.subdir)
+            with open_dict(cfg):
+                cfg.out_dir = str(folder)
+                del cfg["hydra"]
+            cell = Cell(list(job), folder, "missing")
+            try:
+                metrics = finished(folder, run_cell(validate(cfg)))
+            except ValueError as e:  # metrics.json of another cell
+                cell.state, cell.note = "another cell", str(e)
+            else:
+                if metrics is not None:
+                    cell.state, cell.metrics = "finished", metrics
+                    cell.wall_s, cell.wall_from_files = _wall(folder, metrics)
+                elif (folder / ".hydra").exists():
+                    cell.state = "started"
+            out.append(cell)
+    finally:
+        HydraConfig.instance().cfg = previous
+    return out
+
+
+def time_left(found: list[Cell]) -> float | None:
+    """Seconds of one job for the cells not finished: each at the median wall time of its
+    strategy's finished cells (of every finished cell where its strategy has none); None where
+    no cell has finished."""
+    walls = [c.wall_s for c in found if c.wall_s is not None]
+    if not walls:
+        return None
+    per = {}
+    for c in found:
+        if c.wall_s is not None:
+            per.setdefault(c.value(COLUMN), []).append(c.wall_s)
+    overall = statistics.median(walls)
+    return sum(statistics.median(per[c.value(COLUMN)]) if c.value(COLUMN) in per else overall
+               for c in found if c.state != "finished")
+
+
+def _row_label(cell: Cell, excluded: set[str]) -> str:
+    return ", ".join(o for o in cell.overrides if o.partition("=")[0] not in excluded) or "(all)"
+
+
+def _entry(cell: Cell) -> str:
+    if cell.state != "finished":
+        return {"missing": "·", "started": "started", "another cell": "another cell"}[cell.state]
+    e2e = cell.metrics["rates"]["e2e"]
+    wall = "" if cell.wall_s is None else f", {cell.wall_s / 60:.0f} min"
+    return f"{100 * e2e['value']:.0f} (n = {e2e['trials']}{wall})"
+
+
+def report(overrides: list[str], found: list[Cell] | None = None) -> str:
+    """The sweep's cells as markdown: a grid of SR_e2e (%) per swept condition and strategy
+    (``·``: to run), then the counts and the time left."""
+    found = cells(overrides) if found is None else found
+    if not found:
+        raise ValueError(f"the overrides {overrides} describe no job.")
+    # rows: what varies between jobs other than the strategy; the experiment and the like are the same in all
+    varies = {o.partition("=")[0] for c in found for o in c.overrides} - {COLUMN}
+    same = {k for k in varies if len({c.value(k) for c in found}) == 1}
+    columns = list(dict.fromkeys(c.value(COLUMN) for c in found))
+    rows: dict[str, dict] = {}
+    for c in found:
+        rows.setdefault(_row_label(c, same | {COLUMN}), {})[c.value(COLUMN)] = c
+    sweep_dir = found[0].out_dir.parent
+    counts = {s: sum(c.state == s for c in found) for s in STATES}
+    lines = [f"# {sweep_dir}: {counts['finished']} of {len(found)} cells finished"
+             + "".join(f", {counts[s]} {s}" for s in STATES[1:] if counts[s] and s != "missing")
+             + f", {len(found) - counts['finished']} to run", "",
+             f"SR_e2e in % (trials, the cell's wall time); `·`: not run. Sweep: {' '.join(overrides)}", "",
+             "| condition | " + " | ".join(str(c) for c in columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for label, by_column in rows.items():
+        lines.append(f"| {label} | " + " | ".join(_entry(by_column[c]) if c in by_column else "" for c in columns) + " |")
+    walls = [c for c in found if c.wall_s is not None]
+    if walls:
+        from_files = sum(c.wall_from_files for c in walls)
+        lines += ["", f"Finished: {sum(c.wall_s for c in walls) / 3600:.1f} h of job time, a median "
+                      f"{statistics.median(c.wall_s for c in walls) / 60:.1f} min a cell"
+                  + (f" ({from_files} of {len(walls)} from their folders' file times, run before metrics "
+                     "recorded wall_s)" if from_files else "") + "."]
+    left = time_left(found)
+    if counts["finished"] < len(found):
+        lines += ["", f"To run: {len(found) - counts['finished']} cells"
+                  + ("" if left is None else f", about {left / 3600:.1f} h of one job at the finished cells' "
+                     "median per strategy (n jobs side by side: about that / n, where the cores allow)")
+                  + ". The same command of tdhd_rl.evaluate runs them and keeps the finished ones."]
+    others = [c for c in found if c.state == "another cell"]
+    for c in others:
+        lines += ["", f"- {c.out_dir}: {c.note}"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("overrides", nargs="+", help="tdhd_rl.evaluate's overrides of the sweep "
+                                                     "(e.g. +experiment=study_tissue_image +delay=d0)")
+    parser.add_argument("--out", type=Path, default=None, help="write the report here too (markdown)")
+    parser.add_argument("--json", type=Path, default=None, help="each cell's overrides, folder, state and wall time")
+    args = parser.parse_args(argv)
+    found = cells(args.overrides)
+    text = report(args.overrides, found)
+    print(text, end="")
+    if args.out:
+        args.out.write_text(text)
+    if args.json:
+        args.json.write_text(json.dumps([{"overrides": c.overrides, "out_dir": str(c.out_dir), "state": c.state,
+                                          "wall_s": c.wall_s, "wall_from_files": c.wall_from_files}
+                                         for c in found], indent=2))
+
+
+if __name__ == "__main__":
+    main()

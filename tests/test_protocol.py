@@ -1,0 +1,61 @@
+"""tdhd_rl.protocol: a sweep's cells as Hydra names their folders, their state on disk (finished,
+started, another cell's, missing) and the time left."""
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from tdhd_rl.protocol import cells, jobs, report, time_left
+from tests.test_evaluate import tiny_checkpoint  # noqa: F401  (the fixture)
+
+
+def test_a_study_experiment_expands_to_its_grid_and_the_command_line_narrows_it(tmp_path):
+    everything = jobs(["+experiment=study_tissue_image"])
+    assert len(everything) == 6 * 9  # delay x disturbances x the experiment's strategies
+    narrowed = cells(["+experiment=study_tissue_image", "+delay=hold_d3", "strategy=fixed_s5,tdhd_tissue_image",
+                      f"hydra.sweep.dir={tmp_path}"])
+    names = sorted(c.out_dir.name for c in narrowed)
+    assert names == ["+delay=hold_d3,+disturbances=eval,strategy=fixed_s5",
+                     "+delay=hold_d3,+disturbances=eval,strategy=tdhd_tissue_image",
+                     "+delay=hold_d3,+disturbances=none,strategy=fixed_s5",
+                     "+delay=hold_d3,+disturbances=none,strategy=tdhd_tissue_image"]
+    assert {c.out_dir.parent for c in narrowed} == {tmp_path} and {c.state for c in narrowed} == {"missing"}
+    assert time_left(narrowed) is None
+    text = report([], narrowed)
+    assert "0 of 4 cells finished, 4 to run" in text and "| +disturbances=none | · | · |" in text  # +delay is the same in all
+
+
+def test_a_sweep_without_a_named_folder_is_refused():
+    with pytest.raises(ValueError, match=r"hydra.sweep.dir is .*\$\{now:.*name the sweep's folder"):
+        cells(["strategy=fixed_s5,fixed_s10"])
+
+
+def test_the_cell_hydra_finished_is_found_and_the_others_are_told_apart(tiny_checkpoint, tmp_path):  # noqa: F811
+    sweep = tmp_path / "sweep"
+    common = [f"checkpoint={tiny_checkpoint}", "env=needle_reach", "env.image_size=[16,16]", "env.max_steps=30",
+              "episodes=2", "chunks_per_batch=2", "threads=1", "video.episodes=0", f"hydra.sweep.dir={sweep}",
+              "hydra.sweep.subdir=${hydra:job.override_dirname}"]
+    subprocess.run([sys.executable, "-m", "tdhd_rl.evaluate", "--multirun", "strategy=fixed_s5", *common],
+                   check=True, cwd=tmp_path, capture_output=True, timeout=600)
+    found = {c.value("strategy"): c for c in cells([*common, "strategy=fixed_s5,fixed_s10"])}
+    done, todo = found["fixed_s5"], found["fixed_s10"]
+    assert done.state == "finished" and list(sweep.rglob("metrics.json")) == [done.out_dir / "metrics.json"]  # Hydra's folder
+    assert done.wall_s == done.metrics["wall_s"] > 0 and not done.wall_from_files
+    assert todo.state == "missing" and time_left([done, todo]) == done.wall_s  # no s = 10 yet: the overall median
+    assert "1 of 2 cells finished, 1 to run" in report([], [done, todo])
+
+    (todo.out_dir / ".hydra").mkdir(parents=True)  # a job that started and was killed
+    assert {c.value("strategy"): c.state for c in cells([*common, "strategy=fixed_s5,fixed_s10"])}["fixed_s10"] == "started"
+    shutil.copy(done.out_dir / "metrics.json", todo.out_dir / "metrics.json")  # s = 5's results in s = 10's folder
+    again = {c.value("strategy"): c for c in cells([*common, "strategy=fixed_s5,fixed_s10"])}
+    assert again["fixed_s10"].state == "another cell" and "['strategy']" in again["fixed_s10"].note
+    assert again["fixed_s5"].state == "finished"
+
+    metrics = json.loads((done.out_dir / "metrics.json").read_text())  # a run from before metrics had wall_s
+    del metrics["wall_s"]
+    (done.out_dir / "metrics.json").write_text(json.dumps(metrics))
+    old = {c.value("strategy"): c for c in cells([*common, "strategy=fixed_s5"])}["fixed_s5"]
+    assert old.state == "finished" and old.wall_from_files and old.wall_s > 0
+    assert "from their folders' file times" in report([], [old])
