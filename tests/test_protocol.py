@@ -59,3 +59,14 @@ def test_the_cell_hydra_finished_is_found_and_the_others_are_told_apart(tiny_che
     old = {c.value("strategy"): c for c in cells([*common, "strategy=fixed_s5"])}["fixed_s5"]
     assert old.state == "finished" and old.wall_from_files and old.wall_s > 0
     assert "from their folders' file times" in report([], [old])
+
+
+def test_the_time_left_is_each_missing_cells_strategy_median_or_the_overall_one(tmp_path):
+    from tdhd_rl.protocol import Cell
+
+    def cell(strategy, state, wall=None):
+        return Cell([f"strategy={strategy}", "+delay=d0"], tmp_path / strategy, state, wall_s=wall)
+
+    found = [cell("a", "finished", 10.0), cell("a", "finished", 30.0), cell("c", "finished", 100.0),
+             cell("a", "missing"), cell("b", "started"), cell("c", "another cell")]
+    assert time_left(found) == 20.0 + 30.0 + 100.0  # a: its median; b: none finished, every cell's; c: its own
