@@ -3,6 +3,7 @@ run, and what the rest costs on this machine.
 
     python -m tdhd_rl.protocol +experiment=study_tissue_image
     python -m tdhd_rl.protocol +experiment=study_needle +delay=hold_d3 strategy=fixed_s5,tdhd_needle_state
+    python -m tdhd_rl.protocol --experiments study_needle,study_needle_calibration   # a row each
 
 The overrides are ``tdhd_rl.evaluate``'s: the sweep is expanded as Hydra's basic sweeper expands
 it (the experiment's ``hydra.sweeper.params``, then the command line's), each job's folder is
@@ -76,7 +77,9 @@ def _wall(out_dir: Path, metrics: dict) -> tuple[float | None, bool]:
         return float(metrics["wall_s"]), False
     start = out_dir / ".hydra" / "config.yaml"  # Hydra writes it as the job starts
     if start.exists():
-        return (out_dir / "metrics.json").stat().st_mtime - start.stat().st_mtime, True
+        wall = (out_dir / "metrics.json").stat().st_mtime - start.stat().st_mtime
+        if wall > 0:  # else a later sweep's job found the cell finished and kept it, rewriting .hydra
+            return wall, True
     return None, False
 
 
@@ -165,12 +168,16 @@ def report(overrides: list[str], found: list[Cell] | None = None) -> str:
     for label, by_column in rows.items():
         lines.append(f"| {label} | " + " | ".join(_entry(by_column[c]) if c in by_column else "" for c in columns) + " |")
     walls = [c for c in found if c.wall_s is not None]
+    untimed = sum(c.state == "finished" and c.wall_s is None for c in found)
     if walls:
         from_files = sum(c.wall_from_files for c in walls)
-        lines += ["", f"Finished: {sum(c.wall_s for c in walls) / 3600:.1f} h of job time, a median "
-                      f"{statistics.median(c.wall_s for c in walls) / 60:.1f} min a cell"
-                  + (f" ({from_files} of {len(walls)} from their folders' file times, run before metrics "
+        lines += ["", f"Finished: {sum(c.wall_s for c in walls) / 3600:.1f} h of job time over {len(walls)} cells, "
+                      f"a median {statistics.median(c.wall_s for c in walls) / 60:.1f} min a cell"
+                  + (f" ({from_files} of them from their folders' file times, run before metrics "
                      "recorded wall_s)" if from_files else "") + "."]
+    if untimed:
+        lines += ["", f"{untimed} finished cells have no wall time: run before metrics recorded wall_s, and "
+                      "kept by a later sweep, whose job rewrote their .hydra folder."]
     left = time_left(found)
     if counts["finished"] < len(found):
         lines += ["", f"To run: {len(found) - counts['finished']} cells"
@@ -183,14 +190,44 @@ def report(overrides: list[str], found: list[Cell] | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def overview(experiments: list[str], overrides: list[str] = ()) -> str:
+    """One row per experiment (``conf/experiment/<name>.yaml``, with ``overrides`` on each): its
+    sweep folder, cells finished of all, the job time they took and the time left (markdown)."""
+    lines = ["| experiment | folder | cells finished | their job time, h (cells timed) | to run | time left, one job (h) |",
+             "|---|---|---|---|---|---|"]
+    hours = {"done": 0.0, "left": 0.0}
+    for name in experiments:
+        found = cells([f"+experiment={name}", *overrides])
+        done = sum(c.wall_s or 0.0 for c in found) / 3600
+        todo = sum(c.state != "finished" for c in found)
+        left = time_left(found) if todo else 0.0
+        hours["done"] += done
+        hours["left"] += (left or 0.0) / 3600
+        timed = sum(c.wall_s is not None for c in found)
+        lines.append(f"| {name} | {found[0].out_dir.parent} | {len(found) - todo} of {len(found)} | {done:.1f} ({timed}) | {todo} | "
+                     + ("? (no cell finished)" if left is None else f"{left / 3600:.1f}") + " |")
+    lines.append(f"| all | | | {hours['done']:.1f} | | {hours['left']:.1f} (where known) |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("overrides", nargs="+", help="tdhd_rl.evaluate's overrides of the sweep "
+    parser.add_argument("overrides", nargs="*", help="tdhd_rl.evaluate's overrides of the sweep "
                                                      "(e.g. +experiment=study_tissue_image +delay=d0)")
+    parser.add_argument("--experiments", default=None,
+                        help="comma-separated conf/experiment names: one row each (the overrides apply to each)")
     parser.add_argument("--out", type=Path, default=None, help="write the report here too (markdown)")
     parser.add_argument("--json", type=Path, default=None, help="each cell's overrides, folder, state and wall time")
     args = parser.parse_args(argv)
+    if args.experiments:
+        text = overview([e for e in args.experiments.split(",") if e], args.overrides)
+        print(text, end="")
+        if args.out:
+            args.out.write_text(text)
+        return
+    if not args.overrides:
+        parser.error("name the sweep's overrides (e.g. +experiment=study_needle), or --experiments.")
     found = cells(args.overrides)
     text = report(args.overrides, found)
     print(text, end="")

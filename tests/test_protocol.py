@@ -1,6 +1,7 @@
 """tdhd_rl.protocol: a sweep's cells as Hydra names their folders, their state on disk (finished,
 started, another cell's, missing) and the time left."""
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -60,6 +61,12 @@ def test_the_cell_hydra_finished_is_found_and_the_others_are_told_apart(tiny_che
     assert old.state == "finished" and old.wall_from_files and old.wall_s > 0
     assert "from their folders' file times" in report([], [old])
 
+    later = (old.out_dir / "metrics.json").stat().st_mtime + 60  # a later sweep kept it and rewrote .hydra
+    os.utime(old.out_dir / ".hydra" / "config.yaml", (later, later))
+    kept = cells([*common, "strategy=fixed_s5"])[0]
+    assert kept.state == "finished" and kept.wall_s is None
+    assert "1 finished cells have no wall time" in report([], [kept])
+
 
 def test_the_time_left_is_each_missing_cells_strategy_median_or_the_overall_one(tmp_path):
     from tdhd_rl.protocol import Cell
@@ -70,3 +77,11 @@ def test_the_time_left_is_each_missing_cells_strategy_median_or_the_overall_one(
     found = [cell("a", "finished", 10.0), cell("a", "finished", 30.0), cell("c", "finished", 100.0),
              cell("a", "missing"), cell("b", "started"), cell("c", "another cell")]
     assert time_left(found) == 20.0 + 30.0 + 100.0  # a: its median; b: none finished, every cell's; c: its own
+
+
+def test_the_overview_has_a_row_per_experiment(tmp_path):
+    from tdhd_rl.protocol import overview
+
+    text = overview(["study_tissue_image_repeat", "study_needle_rtc"], [f"hydra.sweep.dir={tmp_path}"])
+    assert "| study_tissue_image_repeat | " in text and "| study_needle_rtc | " in text
+    assert "0 of 5 |" in text and "? (no cell finished)" in text
