@@ -70,6 +70,41 @@ def holm_adjust(pvalues) -> list[float]:
     return out
 
 
+def mantel_haenszel(tables) -> dict:
+    """Two success rates compared across strata (conditions), pooled: each stratum is
+    ``(successes_a, trials_a, successes_b, trials_b)``.
+
+    Returns ``risk_difference`` (the Mantel-Haenszel common difference of a's rate from b's,
+    weights ``n_a n_b / N`` per stratum), its ``ci95`` (Wald, with the Greenland-Robins variance
+    ``sum w^2 (p_a q_a / n_a + p_b q_b / n_b) / (sum w)^2``, for strata of many trials), ``p``
+    (the Cochran-Mantel-Haenszel test that the rates are equal in every stratum, chi-square with
+    one degree of freedom, without a continuity correction) and ``strata``. With one stratum
+    these are the plain difference, its Wald interval and Pearson's chi-square times (N - 1) / N."""
+    tables = [tuple(int(v) for v in t) for t in tables]
+    if not tables:
+        raise ValueError("mantel_haenszel needs at least one stratum.")
+    weight = difference = variance = observed = expected = hypergeometric = 0.0
+    for i, (sa, na, sb, nb) in enumerate(tables):
+        for s, n, name in ((sa, na, "a"), (sb, nb, "b")):
+            if n <= 0 or not 0 <= s <= n:
+                raise ValueError(f"stratum {i}, run {name}: need 0 <= successes <= trials and trials > 0, got {s} of {n}.")
+        total, successes = na + nb, sa + sb
+        pa, pb = sa / na, sb / nb
+        w = na * nb / total
+        weight += w
+        difference += w * (pa - pb)
+        variance += w ** 2 * (pa * (1 - pa) / na + pb * (1 - pb) / nb)
+        observed += sa
+        expected += na * successes / total
+        if total > 1:
+            hypergeometric += na * nb * successes * (total - successes) / (total ** 2 * (total - 1))
+    rd, se = difference / weight, math.sqrt(variance) / weight
+    z = 1.959963984540054
+    chi2 = (observed - expected) ** 2 / hypergeometric if hypergeometric > 0 else 0.0
+    return {"risk_difference": rd, "ci95": (rd - z * se, rd + z * se), "p": math.erfc(math.sqrt(chi2 / 2)),
+            "strata": len(tables)}
+
+
 @dataclass(frozen=True)
 class Rate:
     successes: int

@@ -20,7 +20,11 @@ adding their successes and trials. Writes Markdown:
 - the full list of runs, with mean executed lengths;
 - every strategy but the plain fixed horizons against its s_best (:func:`comparisons`), the
   smallest p first, with Holm's adjustment over all of these comparisons: the report's family of
-  tests, so that one small p among many is read as such.
+  tests, so that one small p among many is read as such;
+- each strategy against its s_best pooled over the conditions run (:func:`pooled`: the
+  Mantel-Haenszel difference with its 95% interval and the Cochran-Mantel-Haenszel test, a
+  stratum per condition), where one condition's trials are too few to show a gain of the size
+  the paper reports.
 
 Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
 ``s`` or ``s_max``) is read from the config it ran with: the ``strategy_config`` that
@@ -36,9 +40,10 @@ from collections import defaultdict
 from pathlib import Path
 
 from tdhd_rl._io import atomic_path, write_text_atomic
-from tdhd_rl.metrics import Rate, fisher_exact_p, holm_adjust
+from tdhd_rl.metrics import Rate, fisher_exact_p, holm_adjust, mantel_haenszel
 
-__all__ = ["comparisons", "error_bar", "load_runs", "plot_pareto", "plot_sweep", "save_png", "strategy_label", "summarize"]
+__all__ = ["comparisons", "error_bar", "load_runs", "plot_pareto", "plot_sweep", "pooled", "save_png", "strategy_label",
+           "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -283,6 +288,62 @@ def comparisons(runs: list[dict]) -> list[dict]:
     return out
 
 
+def pooled(rows: list[dict]) -> list[dict]:
+    """:func:`comparisons`' rows of one checkpoint and strategy pooled over their conditions
+    (:func:`~tdhd_rl.metrics.mantel_haenszel`, a stratum per condition): does the strategy beat
+    the best fixed horizon on the whole, where no single condition has the trials to say? Only
+    conditions whose s_best was chosen among several fixed horizons count (on the calibration
+    seeds, or on the trials where those were not run), and only strategies with two or more of
+    them. One dict per strategy: ``env``, ``checkpoint``, ``strategy``, ``rows`` (its
+    conditions' comparisons), ``calibrated`` (how many chose s_best on calibration seeds), the
+    pooled ``successes`` / ``trials`` of the strategy and of its s_best cells, mantel_haenszel's
+    ``risk_difference`` / ``ci95`` / ``p``, and ``p_holm`` over the strategies returned."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for row in rows:  # a strategy is its class and parameters (TDHD with s_max = 15 is not TDHD's config)
+        if row["calibrated"] or row["fixed_runs"] > 1:
+            run = row["run"]
+            groups[(run["env"], run["checkpoint"], str(run["strategy"]), bool(run.get("rtc")))].append(row)
+    groups = {k: g for k, g in groups.items() if len(g) >= 2}
+    labels = defaultdict(list)
+    for key, group in groups.items():
+        labels[(key[0], key[1], strategy_label(group[0]["run"]))].append(key)
+    def params(repr_: str) -> set[str]:  # "TDHDTransform(s_min=5, s_max=15)" -> {"s_min=5", "s_max=15"}
+        return {p.strip() for p in repr_.partition("(")[2].rstrip(")").split(",") if p.strip()}
+
+    out = []
+    for (env, checkpoint, repr_, _), group in groups.items():
+        strategy = strategy_label(group[0]["run"])
+        same = labels[(env, checkpoint, strategy)]
+        if len(same) > 1:  # the same kind with other parameters: name the ones that differ
+            shared = set.intersection(*(params(k[2]) for k in same))
+            strategy = f"{strategy} ({', '.join(sorted(params(repr_) - shared)) or repr_})"
+        tables = [(r["run"]["rates"]["e2e"]["successes"], r["run"]["rates"]["e2e"]["trials"],
+                   r["s_best"]["rates"]["e2e"]["successes"], r["s_best"]["rates"]["e2e"]["trials"]) for r in group]
+        out.append({"env": env, "checkpoint": checkpoint, "strategy": strategy, "rows": group,
+                    "calibrated": sum(r["calibrated"] for r in group),
+                    "successes": (sum(t[0] for t in tables), sum(t[2] for t in tables)),
+                    "trials": (sum(t[1] for t in tables), sum(t[3] for t in tables)),
+                    **mantel_haenszel(tables)})
+    for row, adjusted in zip(out, holm_adjust([row["p"] for row in out])):
+        row["p_holm"] = adjusted
+    return out
+
+
+def _pooled_table(rows: list[dict]) -> list[str]:
+    """:func:`pooled`'s rows as Markdown, the smallest p first."""
+    lines = [f"### Each strategy against s_best pooled over its conditions: Mantel-Haenszel, and Holm's "
+             f"adjustment over these {len(rows)} strategies", ""]
+    return lines + _table(
+        ["env", "checkpoint", "strategy", "conditions (s_best on calibration seeds)", "SR_e2e pooled",
+         "s_best's pooled", "difference (points) [95% CI]", "p (CMH)", "p (Holm)"], [
+            [r["env"], r["checkpoint"], r["strategy"], f"{len(r['rows'])} ({r['calibrated']})",
+             f"{100 * r['successes'][0] / r['trials'][0]:.1f} (n={r['trials'][0]})",
+             f"{100 * r['successes'][1] / r['trials'][1]:.1f} (n={r['trials'][1]})",
+             f"{100 * r['risk_difference']:+.1f} [{100 * r['ci95'][0]:+.1f}, {100 * r['ci95'][1]:+.1f}]",
+             f"{r['p']:.2g}", f"{r['p_holm']:.2g}"]
+            for r in sorted(rows, key=lambda r: r["p"])]) + [""]
+
+
 def _chosen(row: dict) -> str:
     """How a :func:`comparisons` row's s_best was chosen."""
     if row["calibrated"]:
@@ -373,6 +434,9 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
     rows = comparisons(everything)
     if rows:
         out += _comparison_table(rows)
+    together = pooled(rows)
+    if together:
+        out += _pooled_table(together)
     return "\n".join(out)
 
 

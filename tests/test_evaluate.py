@@ -41,6 +41,29 @@ def test_holm_adjust_known_values():
         holm_adjust([0.1, float("nan")])
 
 
+def test_mantel_haenszel_known_values():
+    import math
+
+    from tdhd_rl.metrics import mantel_haenszel
+
+    # statsmodels' StratifiedTable(...).test_null_odds(correction=False) on these three strata:
+    # statistic 2.3343953656770458, p 0.12654411680096356
+    pooled = mantel_haenszel([(38, 100, 32, 100), (33, 100, 29, 100), (51, 100, 43, 100)])
+    assert pooled["p"] == pytest.approx(0.12654411680096356, rel=1e-9) and pooled["strata"] == 3
+    assert pooled["risk_difference"] == pytest.approx(0.06)  # equal weights: the mean of 6, 4 and 8 points
+    # one stratum: the plain difference, its Wald interval, Pearson's chi-square x (N - 1) / N
+    one = mantel_haenszel([(38, 100, 32, 100)])
+    half = 1.959963984540054 * math.sqrt(0.38 * 0.62 / 100 + 0.32 * 0.68 / 100)
+    assert one["ci95"] == pytest.approx((0.06 - half, 0.06 + half))
+    pearson = 200 * (38 * 68 - 62 * 32) ** 2 / (100 * 100 * 70 * 130)
+    assert one["p"] == pytest.approx(math.erfc(math.sqrt(pearson * 199 / 200 / 2)))
+    assert mantel_haenszel([(10, 10, 20, 20)])["p"] == 1.0  # every trial succeeded: nothing to test
+    with pytest.raises(ValueError, match="stratum 1, run b: .* got 3 of 0"):
+        mantel_haenszel([(1, 2, 1, 2), (1, 2, 3, 0)])
+    with pytest.raises(ValueError, match="at least one stratum"):
+        mantel_haenszel([])
+
+
 def test_hierarchical_rates_follow_the_paper():
     # 20 trials: 20 reach, 18 pick, 12 regrasp -> pi0.5+TDHD needle row of Table I (100/90/60)
     success = np.zeros((20, 3), bool)

@@ -150,6 +150,44 @@ def test_every_strategy_is_tested_against_its_s_best_with_holms_adjustment(tmp_p
     assert f"| s=5 (calibration seeds) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
 
 
+def test_each_strategy_is_pooled_over_its_conditions_against_their_s_best(tmp_path):
+    """Mantel-Haenszel over the conditions whose s_best was chosen among several fixed horizons; a
+    strategy's variants (other parameters) are pooled apart and named by what differs."""
+    from tdhd_rl.metrics import mantel_haenszel
+    from tdhd_rl.summarize import comparisons, load_runs, pooled, summarize
+
+    _cell(tmp_path / "e5", 5, 60, 100)  # eval disturbances: s_best s = 5 on the calibration seeds
+    _cell(tmp_path / "e25", 25, 70, 100)
+    _cell(tmp_path / "c5", 5, 80, 100, split="calibration")
+    _cell(tmp_path / "c25", 25, 50, 100, split="calibration")
+    _cell(tmp_path / "etdhd", None, 66, 100, tdhd=True)
+    _cell(tmp_path / "n25", 25, 90, 100, disturbances="none")  # none: s_best s = 25, the better of two on the trials
+    _cell(tmp_path / "n10", 10, 80, 100, disturbances="none")
+    _cell(tmp_path / "ntdhd", None, 93, 100, disturbances="none", tdhd=True)
+    for name, disturbances in (("esmax", "eval"), ("nsmax", "none")):  # TDHD capped at s_max = 15 in both
+        _cell(tmp_path / name, None, 50, 100, disturbances=disturbances, tdhd=True)
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        m.update(strategy="TDHDTransform(s_min=5, s_max=15)", strategy_config={**m["strategy_config"], "s_max": 15})
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    for name in ("etdhd", "ntdhd"):
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        m.update(strategy="TDHDTransform(s_min=5, s_max=25)")
+        (tmp_path / name / "metrics.json").write_text(json.dumps(m))
+    _cell(tmp_path / "x25", 25, 40, 100, disturbances="slip")  # a condition with one fixed horizon: left out
+    _cell(tmp_path / "xtdhd", None, 90, 100, disturbances="slip", tdhd=True)
+    runs = load_runs([tmp_path])
+    rows = sorted(pooled(comparisons(runs)), key=lambda r: r["strategy"], reverse=True)
+    assert [(r["strategy"], len(r["rows"]), r["calibrated"]) for r in rows] == [("TDHD (s_max=25)", 2, 1),
+                                                                              ("TDHD (s_max=15)", 2, 1)]
+    expected = mantel_haenszel([(66, 100, 60, 100), (93, 100, 90, 100)])
+    assert rows[0]["risk_difference"] == pytest.approx(expected["risk_difference"])
+    assert rows[0]["p"] == pytest.approx(expected["p"]) and rows[0]["trials"] == (200, 200)
+    assert rows[0]["successes"] == (66 + 93, 60 + 90)
+    table = summarize([tmp_path])
+    assert "pooled over its conditions: Mantel-Haenszel, and Holm's adjustment over these 2 strategies" in table
+    assert f"| TDHD (s_max=25) | 2 (1) | 79.5 (n=200) | 75.0 (n=200) | {100 * expected['risk_difference']:+.1f} [" in table
+
+
 def test_every_pareto_panel_labels_its_policy_call_axis(tmp_path, monkeypatch):
     """A panel whose points span less than one of the 1-2-5 steps (21-40 policy calls) still has
     labelled ticks on its log axis."""
