@@ -6,7 +6,8 @@ per cell, from one machine or several) and writes into ``--out-dir``:
 - ``tables.md``: :func:`tdhd_rl.summarize.summarize`'s Table I and one Table II per
   checkpoint and condition (s_best chosen on the calibration seeds, reported on the
   evaluation seeds; the paper's choice on the reported trials beside it), and every strategy
-  against its s_best with Holm's adjustment over the report's comparisons;
+  against its s_best with Holm's adjustment over the report's comparisons, and pooled over
+  its conditions;
 - ``pareto.png``: SR_e2e against policy calls per episode, a panel per condition
   (:func:`tdhd_rl.summarize.plot_pareto`);
 - ``delay.png``: SR_e2e against the inference delay (d = 0, 3 hold, 3 concurrent, then any other), a panel per
@@ -14,7 +15,10 @@ per cell, from one machine or several) and writes into ``--out-dir``:
 - ``level.png`` (with ``--level <disturbance>``): SR_e2e against that disturbance's level;
 - ``events.png``: TDHD's executed length and divergence around each stage's contact event
   (the control step at which the stage's predicate first held: the grasp, the lift, the
-  handover, the cut), from the episodes of the TDHD runs.
+  handover, the cut), from the episodes of the TDHD runs;
+- ``forest.png`` (where a strategy has two or more conditions with a chosen s_best): each
+  strategy's SR_e2e minus s_best's per condition and pooled over them
+  (:func:`tdhd_rl.summarize.pooled`, Mantel-Haenszel).
 """
 from __future__ import annotations
 
@@ -27,10 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from tdhd_rl._io import write_text_atomic
-from tdhd_rl.summarize import (_is_tdhd, error_bar, load_runs, plot_pareto, save_png, strategy_label,
-                               summarize)
+from tdhd_rl.summarize import (_is_tdhd, comparisons, error_bar, load_runs, plot_pareto, pooled, save_png,
+                               strategy_label, summarize)
 
-__all__ = ["delay_panels", "event_profile", "plot_delay", "plot_events", "plot_level", "write_study"]
+__all__ = ["delay_panels", "event_profile", "plot_delay", "plot_events", "plot_forest", "plot_level", "write_study"]
 
 DELAYS = ("hold d=0", "", "hold d=3", "concurrent d=3")  #: the delay labels in plotting order ("": d=1 hold)
 
@@ -213,6 +217,41 @@ def plot_events(runs: list[dict], path: str | Path, folders: list[tuple[Path, di
     return save_png(fig, path)
 
 
+def plot_forest(runs: list[dict], path: str | Path, rows: list[dict] | None = None) -> Path:
+    """Each strategy's SR_e2e minus its s_best's, in points: a dot with its 95% interval per
+    condition (Wald) and the Mantel-Haenszel pooled difference as a diamond (:func:`pooled`'s
+    rows, the smallest p first, from the top). Left of zero: below the best fixed horizon."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tdhd_rl.metrics import mantel_haenszel
+
+    rows = sorted(pooled(comparisons(runs)) if rows is None else rows, key=lambda r: r["p"])
+    if not rows:
+        raise ValueError("no strategy has two or more conditions with an s_best chosen among several fixed horizons.")
+    fig, ax = plt.subplots(figsize=(8.5, 0.9 + 0.55 * len(rows)))
+    for y, row in enumerate(reversed(rows)):
+        for i, c in enumerate(row["rows"]):
+            a, b = c["run"]["rates"]["e2e"], c["s_best"]["rates"]["e2e"]
+            one = mantel_haenszel([(a["successes"], a["trials"], b["successes"], b["trials"])])
+            dy = 0.3 * ((i + 0.5) / len(row["rows"]) - 0.5)
+            lo, hi = one["ci95"]
+            ax.errorbar([100 * one["risk_difference"]], [y + 0.15 + dy], xerr=[[100 * (one["risk_difference"] - lo)],
+                        [100 * (hi - one["risk_difference"])]], fmt="o", ms=3, color="0.55", lw=0.8)
+        lo, hi = row["ci95"]
+        ax.fill([100 * lo, 100 * row["risk_difference"], 100 * hi, 100 * row["risk_difference"]],
+                [y - 0.2, y - 0.05, y - 0.2, y - 0.35], color="C3" if row["p"] < 0.05 else "C0")
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([f"{Path(r['checkpoint']).stem}: {r['strategy']} ({len(r['rows'])} conditions, p = {r['p']:.2g})"
+                        for r in reversed(rows)], fontsize=8)
+    ax.set_xlabel("SR_e2e minus s_best's (points): per condition (grey), pooled (diamond; red: CMH p < 0.05)")
+    ax.set_title("Each strategy against the best fixed horizon of each condition")
+    return save_png(fig, path)
+
+
 def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:
     """Every table and plot of the study (the module docstring) into ``out_dir``; returns the
     paths written."""
@@ -228,6 +267,9 @@ def write_study(roots, out_dir: str | Path, level: str | None = None) -> dict:
     folders = _event_folders(runs)
     if folders:
         written["events"] = plot_events(runs, out_dir / "events.png", folders)
+    together = pooled(comparisons(runs))
+    if together:
+        written["forest"] = plot_forest(runs, out_dir / "forest.png", together)
     return written
 
 

@@ -266,7 +266,8 @@ def comparisons(runs: list[dict]) -> list[dict]:
     real-time chunking rows) against s_best of its checkpoint and condition (:func:`_s_best`,
     on the evaluation trials), among :func:`load_runs`'s ``runs``. One dict per comparison:
     ``run``, ``s_best``, ``calibrated`` (whether s_best was chosen on calibration runs),
-    ``fixed_runs`` (how many fixed horizons the condition ran), ``p`` (Fisher's exact test of
+    ``fixed_runs`` (how many fixed horizons the condition ran), ``among`` (the horizons s_best was
+    chosen among: the calibration runs', or the trials'), ``p`` (Fisher's exact test of
     SR_e2e) and ``p_holm`` (Holm's adjustment over every comparison returned: the report's family)."""
     evaluation = [r for r in runs if r["split"] == "evaluation"]
     out = []
@@ -274,14 +275,17 @@ def comparisons(runs: list[dict]) -> list[dict]:
         stages, _ = _stage_names([r for r in runs if r["env"] == env])
         for cell in dict.fromkeys((r["checkpoint"], _condition(r)) for r in evaluation if r["env"] == env):
             ck = [r for r in evaluation if r["env"] == env and (r["checkpoint"], _condition(r)) == cell]
-            best, _, calibrated = _s_best(ck, _calibration_for(runs, ck[0]), stages)
+            calibration = _calibration_for(runs, ck[0])
+            best, _, calibrated = _s_best(ck, calibration, stages)
             fixed = sum(_fixed_s(r) is not None and not r.get("rtc") for r in ck)  # the horizons it was chosen among
+            among = sorted({_fixed_s(r) for r in (calibration if calibrated else ck)
+                            if _fixed_s(r) is not None and not r.get("rtc")})
             for run in ck:
                 if best is None or (_fixed_s(run) is not None and not run.get("rtc")):
                     continue
                 a, b = run["rates"]["e2e"], best["rates"]["e2e"]
                 if a["trials"] and b["trials"]:
-                    out.append({"run": run, "s_best": best, "calibrated": calibrated, "fixed_runs": fixed,
+                    out.append({"run": run, "s_best": best, "calibrated": calibrated, "fixed_runs": fixed, "among": among,
                                 "p": fisher_exact_p(a["successes"], a["trials"], b["successes"], b["trials"])})
     for row, adjusted in zip(out, holm_adjust([row["p"] for row in out])):
         row["p_holm"] = adjusted
@@ -347,7 +351,7 @@ def _pooled_table(rows: list[dict]) -> list[str]:
 def _chosen(row: dict) -> str:
     """How a :func:`comparisons` row's s_best was chosen."""
     if row["calibrated"]:
-        return "calibration seeds"
+        return f"calibration seeds, of s = {', '.join(map(str, row['among']))}"
     return "the one fixed horizon run" if row["fixed_runs"] == 1 else f"best of {row['fixed_runs']} on these trials"
 
 

@@ -147,7 +147,8 @@ def test_every_strategy_is_tested_against_its_s_best_with_holms_adjustment(tmp_p
     assert [r["p_holm"] for r in rows] == pytest.approx(holm_adjust(raw)) and rows[1]["p_holm"] == pytest.approx(2 * raw[1])
     table = summarize([tmp_path])
     assert "Holm's adjustment over these 2 comparisons" in table and "| s=25 (best of 2 on these trials) |" in table
-    assert f"| s=5 (calibration seeds) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
+    assert [r["among"] for r in rows] == [[10, 25], [5, 25]]
+    assert f"| s=5 (calibration seeds, of s = 5, 25) | 60.0 [50-69] (n=100) | {raw[1]:.2g} | {2 * raw[1]:.2g} |" in table
 
 
 def test_each_strategy_is_pooled_over_its_conditions_against_their_s_best(tmp_path):
@@ -186,6 +187,11 @@ def test_each_strategy_is_pooled_over_its_conditions_against_their_s_best(tmp_pa
     table = summarize([tmp_path])
     assert "pooled over its conditions: Mantel-Haenszel, and Holm's adjustment over these 2 strategies" in table
     assert f"| TDHD (s_max=25) | 2 (1) | 79.5 (n=200) | 75.0 (n=200) | {100 * expected['risk_difference']:+.1f} [" in table
+    from tdhd_rl.study import plot_forest
+
+    assert plot_forest(runs, tmp_path / "forest.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="no strategy has two or more conditions"):
+        plot_forest([r for r in runs if r["disturbances"]], tmp_path / "none.png")  # "": the condition without
 
 
 def test_every_pareto_panel_labels_its_policy_call_axis(tmp_path, monkeypatch):
