@@ -100,9 +100,9 @@ def cells(overrides: list[str]) -> list[Cell]:
             with open_dict(cfg):
                 cfg.out_dir = str(folder)
                 del cfg["hydra"]
-            cell = Cell(list(job), folder, "missing")
+            cell, identity = Cell(list(job), folder, "missing"), run_cell(validate(cfg))  # a bad config raises here
             try:
-                metrics = finished(folder, run_cell(validate(cfg)))
+                metrics = finished(folder, identity)
             except ValueError as e:  # metrics.json of another cell
                 cell.state, cell.note = "another cell", str(e)
             else:

@@ -85,3 +85,8 @@ def test_the_overview_has_a_row_per_experiment(tmp_path):
     text = overview(["study_tissue_image_repeat", "study_needle_rtc"], [f"hydra.sweep.dir={tmp_path}"])
     assert "| study_tissue_image_repeat | " in text and "| study_needle_rtc | " in text
     assert "0 of 5 |" in text and "? (no cell finished)" in text
+
+
+def test_a_bad_override_is_an_error_not_a_state(tmp_path):
+    with pytest.raises(ValueError, match="episodes"):
+        cells(["+experiment=study_tissue_image_repeat", "episodes=-3", f"hydra.sweep.dir={tmp_path}"])
