@@ -38,6 +38,7 @@ from tdhd_rl.envs import TASKS, make_env
 from tdhd_rl.envs.platform import SceneConfig
 from tdhd_rl.envs.tasks.spec import ACTION_LAYOUT
 from tdhd_rl.metrics import hierarchical_rates, switch_jerk
+from tdhd_rl.summarize import markdown_table
 from tdhd_rl.modules import compiled, load_policy
 from tdhd_rl.observation import check_env_serves, env_observation, observation_groups
 from tdhd_rl.transforms import JawClosureHold, MultiViewVideo, RealTimeChunking, batched_execution_env, execution_stack
@@ -426,11 +427,10 @@ def report(cfg: dict, strategy, stages, episodes: list[dict], chunks: list[dict]
                 writer = csv.DictWriter(f, fieldnames=list(rows[0]))
                 writer.writeheader()
                 writer.writerows(rows)
-    header = "| strategy | " + " | ".join(rates) + " | mean exec len |"
-    row = f"| {metrics['strategy']} | " + " | ".join(str(r) for r in rates.values()) + " | " + ", ".join(
-        f"{s} {v:.1f}" for s, v in metrics["mean_exec_len"].items() if v is not None) + " |"
-    write_text_atomic(out / "results.md", header + "\n|" + "---|" * (len(rates) + 2) + "\n" + row + "\n")
-    log.info("%s", row)
+    table = markdown_table(["strategy", *rates, "mean exec len"], [[metrics["strategy"], *map(str, rates.values()), ", ".join(
+        f"{s} {v:.1f}" for s, v in metrics["mean_exec_len"].items() if v is not None)]])
+    write_text_atomic(out / "results.md", "\n".join(table) + "\n")
+    log.info("%s", table[-1])
     return metrics
 
 

@@ -29,6 +29,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf, open_dict
 
 from tdhd_rl.evaluate import finished, run_cell, validate
+from tdhd_rl.summarize import markdown_table
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 COLUMN = "strategy"  # the tables' columns: one per strategy swept; the other swept keys are the rows
@@ -39,7 +40,8 @@ STATES = ("finished", "started", "missing", "another cell")
 class Cell:
     """One job of the sweep."""
     overrides: list[str]  # the job's overrides as the sweeper hands them to the launcher
-    out_dir: Path
+    out_dir: Path  # sweep_dir / the job's subdir
+    sweep_dir: Path
     state: str  # one of STATES
     metrics: dict | None = None  # a finished cell's metrics.json
     wall_s: float | None = None
@@ -96,11 +98,13 @@ def cells(overrides: list[str]) -> list[Cell]:
                 raise ValueError(f"hydra.sweep.dir is {sweep_dir!r}, a new folder each run: name the sweep's folder "
                                  "(an experiment's hydra.sweep.dir, or hydra.sweep.dir=... on the command line).")
             HydraConfig.instance().set_config(cfg)  # resolves ${hydra:job.override_dirname} in the subdir
-            folder = Path(cfg.hydra.sweep.dir) / str(cfg.hydra.sweep.subdir)
+            cfg_sweep = str(cfg.hydra.sweep.dir)
+            folder = Path(cfg_sweep) / str(cfg.hydra.sweep.subdir)
             with open_dict(cfg):
                 cfg.out_dir = str(folder)
                 del cfg["hydra"]
-            cell, identity = Cell(list(job), folder, "missing"), run_cell(validate(cfg))  # a bad config raises here
+            identity = run_cell(validate(cfg))  # a bad config raises here
+            cell = Cell(list(job), folder, Path(cfg_sweep), "missing")
             try:
                 metrics = finished(folder, identity)
             except ValueError as e:  # metrics.json of another cell
@@ -158,15 +162,14 @@ def report(overrides: list[str], found: list[Cell] | None = None) -> str:
     rows: dict[str, dict] = {}
     for c in found:
         rows.setdefault(_row_label(c, same | {COLUMN}), {})[c.value(COLUMN)] = c
-    sweep_dir = found[0].out_dir.parent
+    sweep_dir = found[0].sweep_dir
     counts = {s: sum(c.state == s for c in found) for s in STATES}
     lines = [f"# {sweep_dir}: {counts['finished']} of {len(found)} cells finished"
              + "".join(f", {counts[s]} {s}" for s in STATES[1:] if counts[s] and s != "missing")
              + f", {len(found) - counts['finished']} to run", "",
-             f"SR_e2e in % (trials, the cell's wall time); `·`: not run. Sweep: {' '.join(overrides)}", "",
-             "| condition | " + " | ".join(str(c) for c in columns) + " |", "|---" * (len(columns) + 1) + "|"]
-    for label, by_column in rows.items():
-        lines.append(f"| {label} | " + " | ".join(_entry(by_column[c]) if c in by_column else "" for c in columns) + " |")
+             f"SR_e2e in % (trials, the cell's wall time); `·`: not run. Sweep: {' '.join(overrides)}", ""]
+    lines += markdown_table(["condition", *map(str, columns)], [
+        [label, *(_entry(by_column[c]) if c in by_column else "" for c in columns)] for label, by_column in rows.items()])
     walls = [c for c in found if c.wall_s is not None]
     untimed = sum(c.state == "finished" and c.wall_s is None for c in found)
     if walls:
@@ -193,8 +196,7 @@ def report(overrides: list[str], found: list[Cell] | None = None) -> str:
 def overview(experiments: list[str], overrides: list[str] = ()) -> str:
     """One row per experiment (``conf/experiment/<name>.yaml``, with ``overrides`` on each): its
     sweep folder, cells finished of all, the job time they took and the time left (markdown)."""
-    lines = ["| experiment | folder | cells finished | their job time, h (cells timed) | to run | time left, one job (h) |",
-             "|---|---|---|---|---|---|"]
+    table = []
     hours = {"done": 0.0, "left": 0.0}
     for name in experiments:
         found = cells([f"+experiment={name}", *overrides])
@@ -204,10 +206,11 @@ def overview(experiments: list[str], overrides: list[str] = ()) -> str:
         hours["done"] += done
         hours["left"] += (left or 0.0) / 3600
         timed = sum(c.wall_s is not None for c in found)
-        lines.append(f"| {name} | {found[0].out_dir.parent} | {len(found) - todo} of {len(found)} | {done:.1f} ({timed}) | {todo} | "
-                     + ("? (no cell finished)" if left is None else f"{left / 3600:.1f}") + " |")
-    lines.append(f"| all | | | {hours['done']:.1f} | | {hours['left']:.1f} (where known) |")
-    return "\n".join(lines) + "\n"
+        table.append([name, str(found[0].sweep_dir), f"{len(found) - todo} of {len(found)}", f"{done:.1f} ({timed})",
+                      str(todo), "? (no cell finished)" if left is None else f"{left / 3600:.1f}"])
+    table.append(["all", "", "", f"{hours['done']:.1f}", "", f"{hours['left']:.1f} (where known)"])
+    return "\n".join(markdown_table(["experiment", "folder", "cells finished", "their job time, h (cells timed)", "to run",
+                                      "time left, one job (h)"], table)) + "\n"
 
 
 def main(argv=None) -> None:

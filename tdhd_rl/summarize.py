@@ -42,8 +42,8 @@ from pathlib import Path
 from tdhd_rl._io import atomic_path, write_text_atomic
 from tdhd_rl.metrics import Rate, fisher_exact_p, holm_adjust, mantel_haenszel
 
-__all__ = ["comparisons", "error_bar", "load_runs", "plot_pareto", "plot_sweep", "pooled", "save_png", "strategy_label",
-           "summarize"]
+__all__ = ["comparisons", "error_bar", "load_runs", "markdown_table", "plot_pareto", "plot_sweep", "pooled", "save_png",
+           "strategy_label", "summarize"]
 
 
 def _cell(rate: dict) -> str:
@@ -214,8 +214,12 @@ def _stage_names(runs: list[dict]) -> tuple[list[str], list[str]]:
     return stages, [k for k in names if "|" in k]
 
 
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+def markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table; a ``|`` in a cell (the conditional rates' ``lift|reach``) is escaped."""
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"
+
+    return [line(header), "|" + "---|" * len(header), *map(line, rows)]
 
 
 def _best_fixed(runs: list[dict], stages: list[str]) -> dict | None:
@@ -301,7 +305,8 @@ def pooled(rows: list[dict]) -> list[dict]:
     them. One dict per strategy: ``env``, ``checkpoint``, ``strategy``, ``rows`` (its
     conditions' comparisons), ``calibrated`` (how many chose s_best on calibration seeds), the
     pooled ``successes`` / ``trials`` of the strategy and of its s_best cells, mantel_haenszel's
-    ``risk_difference`` / ``ci95`` / ``p``, and ``p_holm`` over the strategies returned."""
+    ``risk_difference`` / ``ci95`` / ``p`` of SR_e2e, ``p_holm`` over the strategies returned, and
+    ``rates``: mantel_haenszel of each stage's and conditional rate (where the difference arises)."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for row in rows:  # a strategy is its class and parameters (TDHD with s_max = 15 is not TDHD's config)
         if row["calibrated"] or row["fixed_runs"] > 1:
@@ -327,17 +332,49 @@ def pooled(rows: list[dict]) -> list[dict]:
                     "calibrated": sum(r["calibrated"] for r in group),
                     "successes": (sum(t[0] for t in tables), sum(t[2] for t in tables)),
                     "trials": (sum(t[1] for t in tables), sum(t[3] for t in tables)),
-                    **mantel_haenszel(tables)})
+                    **mantel_haenszel(tables), "rates": _pooled_rates(group)})
     for row, adjusted in zip(out, holm_adjust([row["p"] for row in out])):
         row["p_holm"] = adjusted
     return out
+
+
+def _pooled_rates(group: list[dict]) -> dict[str, dict]:
+    """:func:`~tdhd_rl.metrics.mantel_haenszel` of every rate the runs report (each stage's
+    hierarchical rate, the conditional ones), over the conditions where both sides have trials
+    of it (a conditional rate has none where no trial reached its condition)."""
+    out = {}
+    for key in dict.fromkeys(k for r in group for k in r["run"]["rates"]):
+        tables = [(a[key]["successes"], a[key]["trials"], b[key]["successes"], b[key]["trials"])
+                  for a, b in ((r["run"]["rates"], r["s_best"]["rates"]) for r in group)
+                  if key in a and key in b and a[key]["trials"] and b[key]["trials"]]
+        if tables:
+            out[key] = mantel_haenszel(tables)
+    return out
+
+
+def _pooled_stage_table(rows: list[dict]) -> list[str]:
+    """:func:`pooled`'s rows per rate (the stages, then the conditional rates) as Markdown, one
+    table per env: where a strategy's difference from s_best arises. Not adjusted: read it as
+    the place of the pooled SR_e2e difference above, not as tests of its own."""
+    lines = []
+    for env in dict.fromkeys(r["env"] for r in rows):
+        group = [r for r in rows if r["env"] == env]
+        keys = [k for k in dict.fromkeys(k for r in group for k in r["rates"]) if k != "e2e"]
+        lines += [f"### Where the pooled difference arises ({env}): each rate's Mantel-Haenszel difference from "
+                  "s_best in points [95% CI] and CMH p, not adjusted", ""]
+        lines += markdown_table(["checkpoint", "strategy", *keys], [
+            [r["checkpoint"], r["strategy"], *(
+                (f"{100 * m['risk_difference']:+.1f} [{100 * m['ci95'][0]:+.1f}, {100 * m['ci95'][1]:+.1f}], "
+                 f"p {m['p']:.2g}") if (m := r["rates"].get(k)) else "-" for k in keys)]
+            for r in sorted(group, key=lambda r: r["p"])]) + [""]
+    return lines
 
 
 def _pooled_table(rows: list[dict]) -> list[str]:
     """:func:`pooled`'s rows as Markdown, the smallest p first."""
     lines = [f"### Each strategy against s_best pooled over its conditions: Mantel-Haenszel, and Holm's "
              f"adjustment over these {len(rows)} strategies", ""]
-    return lines + _table(
+    return lines + markdown_table(
         ["env", "checkpoint", "strategy", "conditions (s_best on calibration seeds)", "SR_e2e pooled",
          "s_best's pooled", "difference (points) [95% CI]", "p (CMH)", "p (Holm)"], [
             [r["env"], r["checkpoint"], r["strategy"], f"{len(r['rows'])} ({r['calibrated']})",
@@ -359,7 +396,7 @@ def _comparison_table(rows: list[dict]) -> list[str]:
     """:func:`comparisons`' rows as Markdown, the smallest p first."""
     lines = [f"### Every strategy against s_best: Fisher's exact p of SR_e2e, and Holm's adjustment over these "
              f"{len(rows)} comparisons", ""]
-    return lines + _table(
+    return lines + markdown_table(
         ["env", "checkpoint", "condition", "strategy", "SR_e2e", "s_best", "s_best's SR_e2e", "p", "p (Holm)"], [
             [r["run"]["env"], r["run"]["checkpoint"], _condition(r["run"]) or "-", strategy_label(r["run"]),
              _cell(r["run"]["rates"]["e2e"]),
@@ -411,7 +448,7 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
         stages, conditional = _stage_names([r for r in everything if r["env"] == env])
         title = f" ({env})" if env else ""
         out += [f"### Table I{title}: success rate per method (%)", ""]
-        out += _table(["method", *stages, "total (SR_e2e)", *(f"SR({c})" for c in conditional)], [
+        out += markdown_table(["method", *stages, "total (SR_e2e)", *(f"SR({c})" for c in conditional)], [
             [f"{r['policy']} + {_execution(r)}", *(_cell(r["rates"][k]) for k in [*stages, "e2e", *conditional])]
             for r in env_runs
         ]) + [""]
@@ -421,11 +458,11 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
                 calibration = _calibration_for(everything, ck[0])
                 where = f", {condition}" if condition else ""
                 out += [f"### Table II{title}: execution strategies, {ck[0]['policy']} ({checkpoint}){where} (%)", ""]
-                out += _table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)", "chunks per episode",
+                out += markdown_table(["method", *stages, "total (SR_e2e)", "p (SR_e2e vs s_best)", "chunks per episode",
                                "duration (s)", "jerk at switches (m/s^3)", "clamped steps"],
                               _table_two(ck, calibration, stages)) + [""]
         out += [f"### All runs{title}", ""]
-        out += _table(["checkpoint", "strategy", "split", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated",
+        out += markdown_table(["checkpoint", "strategy", "split", "runs", "episodes", "SR_e2e", "mean exec len", "chunks truncated",
                        "steps per episode", "chunks per episode", "jerk at switches / elsewhere (m/s^3)"], [
             [r["checkpoint"], _label(r, r["strategy"]), r["split"], str(r["runs"]), str(r["episodes"]), _cell(r["rates"]["e2e"]),
              ", ".join(f"{s} {v:.1f}" for s, v in r["mean_exec_len"].items()),
@@ -440,7 +477,7 @@ def summarize(root: str | Path | list, runs: list[dict] | None = None) -> str:
         out += _comparison_table(rows)
     together = pooled(rows)
     if together:
-        out += _pooled_table(together)
+        out += _pooled_table(together) + _pooled_stage_table(together)
     return "\n".join(out)
 
 

@@ -22,7 +22,8 @@ def test_a_study_experiment_expands_to_its_grid_and_the_command_line_narrows_it(
                      "+delay=hold_d3,+disturbances=eval,strategy=tdhd_tissue_image",
                      "+delay=hold_d3,+disturbances=none,strategy=fixed_s5",
                      "+delay=hold_d3,+disturbances=none,strategy=tdhd_tissue_image"]
-    assert {c.out_dir.parent for c in narrowed} == {tmp_path} and {c.state for c in narrowed} == {"missing"}
+    assert {c.out_dir.parent for c in narrowed} == {c.sweep_dir for c in narrowed} == {tmp_path}
+    assert {c.state for c in narrowed} == {"missing"}
     assert time_left(narrowed) is None
     text = report([], narrowed)
     assert "0 of 4 cells finished, 4 to run" in text and "| +disturbances=none | · | · |" in text  # +delay is the same in all
@@ -72,7 +73,7 @@ def test_the_time_left_is_each_missing_cells_strategy_median_or_the_overall_one(
     from tdhd_rl.protocol import Cell
 
     def cell(strategy, state, wall=None):
-        return Cell([f"strategy={strategy}", "+delay=d0"], tmp_path / strategy, state, wall_s=wall)
+        return Cell([f"strategy={strategy}", "+delay=d0"], tmp_path / strategy, tmp_path, state, wall_s=wall)
 
     found = [cell("a", "finished", 10.0), cell("a", "finished", 30.0), cell("c", "finished", 100.0),
              cell("a", "missing"), cell("b", "started"), cell("c", "another cell")]

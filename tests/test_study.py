@@ -343,3 +343,16 @@ def test_a_sweep_runs_on_a_cluster_launcher_and_resumes(tiny_checkpoint, tmp_pat
     killed.unlink()  # as if the sweep was killed before this cell finished
     subprocess.run(args, check=True, cwd=tmp_path, capture_output=True, env=env, timeout=900)
     assert killed.exists() and kept.stat().st_mtime_ns == stamp  # the finished cell was kept
+
+
+def test_a_markdown_table_escapes_the_pipes_in_its_cells():
+    """The conditional rates' names (``lift|reach``) in a header or a cell split the row into more
+    columns than the delimiter row has, and the table does not render."""
+    import re
+
+    from tdhd_rl.summarize import markdown_table as _table
+
+    lines = _table(["method", "SR(lift|reach)"], [["a|b", "1"]])
+    cells = [len(re.split(r"(?<!\\)\|", line)) for line in lines]
+    assert len(set(cells)) == 1, lines
+    assert lines[0] == "| method | SR(lift\\|reach) |" and lines[2] == "| a\\|b | 1 |"
