@@ -24,7 +24,7 @@ adding their successes and trials. Writes Markdown:
 - each strategy against its s_best pooled over the conditions run (:func:`pooled`: the
   Mantel-Haenszel difference with its 95% interval and the Cochran-Mantel-Haenszel test, a
   stratum per condition), where one condition's trials are too few to show a gain of the size
-  the paper reports.
+  the paper reports; then the same per stage and conditional rate (where the difference arises).
 
 Every rate carries its Wilson 95% interval and trial count. A run's strategy (which kind, its
 ``s`` or ``s_max``) is read from the config it ran with: the ``strategy_config`` that
