@@ -231,7 +231,7 @@ def plot_forest(runs: list[dict], path: str | Path, rows: list[dict] | None = No
     rows = sorted(pooled(comparisons(runs)) if rows is None else rows, key=lambda r: r["p"])
     if not rows:
         raise ValueError("no strategy has two or more conditions with an s_best chosen among several fixed horizons.")
-    fig, ax = plt.subplots(figsize=(8.5, 0.9 + 0.55 * len(rows)))
+    fig, ax = plt.subplots(figsize=(10, 1.2 + 0.55 * len(rows)))
     for y, row in enumerate(reversed(rows)):
         for i, c in enumerate(row["rows"]):
             a, b = c["run"]["rates"]["e2e"], c["s_best"]["rates"]["e2e"]
@@ -247,8 +247,8 @@ def plot_forest(runs: list[dict], path: str | Path, rows: list[dict] | None = No
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([f"{Path(r['checkpoint']).stem}: {r['strategy']} ({len(r['rows'])} conditions, p = {r['p']:.2g})"
                         for r in reversed(rows)], fontsize=8)
-    ax.set_xlabel("SR_e2e minus s_best's (points): per condition (grey), pooled (diamond; red: CMH p < 0.05)")
-    ax.set_title("Each strategy against the best fixed horizon of each condition")
+    ax.set_xlabel("SR_e2e minus s_best's (points); grey: per condition; diamond: pooled, red: CMH p < 0.05")
+    fig.suptitle("Each strategy against the best fixed horizon of each condition")
     return save_png(fig, path)
 
 
