@@ -316,6 +316,7 @@ def pooled(rows: list[dict]) -> list[dict]:
     labels = defaultdict(list)
     for key, group in groups.items():
         labels[(key[0], key[1], strategy_label(group[0]["run"]))].append(key)
+
     def params(repr_: str) -> set[str]:  # "TDHDTransform(s_min=5, s_max=15)" -> {"s_min=5", "s_max=15"}
         return {p.strip() for p in repr_.partition("(")[2].rstrip(")").split(",") if p.strip()}
 
