@@ -70,3 +70,25 @@ def test_archive_refuses_a_different_run_of_an_archived_cell(tmp_path, capsys):
     assert json.loads((to / "tissue_image" / "strategy=fixed_s5" / "metrics.json").read_text())["rates"]["e2e"]["successes"] == 9
     with pytest.raises(FileNotFoundError, match="nowhere is not a folder of study runs"):
         archive(tmp_path / "nowhere", to)
+
+
+def test_the_archived_cells_are_of_the_shipped_checkpoints():
+    """Every cell kept in docs/results/study loads, and was run with the checkpoint now shipped
+    (a re-made checkpoint makes its archived cells stale: re-run them)."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cells = sorted((root / "docs" / "results" / "study").rglob("metrics.json"))
+    if not cells:
+        pytest.skip("no archived cells")
+    runs = load_runs(root / "docs" / "results" / "study")
+    assert sum(len(r["dirs"]) for r in runs) == len(cells)
+    digests = {}
+    for path in cells:
+        cell = json.loads(path.read_text())["cell"]
+        shipped = root / cell["checkpoint"]
+        assert shipped.exists(), f"{path}: its checkpoint {cell['checkpoint']} is not in the repository"
+        if shipped not in digests:
+            digests[shipped] = hashlib.sha256(shipped.read_bytes()).hexdigest()
+        assert cell["checkpoint_sha256"] == digests[shipped], f"{path}: run with another {cell['checkpoint']} than the one shipped"
