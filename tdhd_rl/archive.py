@@ -7,7 +7,7 @@ contact-event plot), beside videos and logs. Run folders live outside version co
 (``runs/``, hours of compute each); this copies each finished cell's small files into ``--to``
 (``docs/results/study`` in docs/results.md) under ``<run dir's name>/<cell folder>``, so that
 ``python -m tdhd_rl.study`` remakes the report from a clean clone. ``--events`` adds the chunks
-(a few hundred kB a cell, so only where the event plot needs them: the TDHD cells).
+of every cell that has them (a few hundred kB a cell; the event plot reads the TDHD cells').
 
 A cell already archived is left as it is when its files are the same, and refused (the files
 named) when they differ: a different run of the same cell is not overwritten unless ``--force``
@@ -54,14 +54,13 @@ def archive(roots, to: str | Path, *, events: bool = False, force: bool = False)
                 continue
             target = to / root.name / cell.relative_to(root)
             files = _files(cell, events)
-            differ = [(f, target / f.name) for f in files if (target / f.name).exists()
-                      and (target / f.name).read_bytes() != f.read_bytes()]
+            kept = [f for f in files if (target / f.name).exists()]
+            differ = [f for f in kept if (target / f.name).read_bytes() != f.read_bytes()]
             if differ and not force:
                 raise FileExistsError("archive: a different run of an archived cell: " + "; ".join(
-                    f"{new} differs from {old}" for new, old in differ) + " (force=True / --force replaces it).")
-            plans.append((target, files))
-    for target, files in plans:  # nothing copied before every cell is checked
-        new = [f for f in files if not (target / f.name).exists() or (target / f.name).read_bytes() != f.read_bytes()]
+                    f"{f} differs from {target / f.name}" for f in differ) + " (force=True / --force replaces it).")
+            plans.append((target, [f for f in files if f not in kept] + differ))
+    for target, new in plans:  # nothing copied before every cell is checked
         for f in new:
             with atomic_path(target / f.name) as tmp:
                 shutil.copyfile(f, tmp)
