@@ -4,6 +4,7 @@ run, and what the rest costs on this machine.
     python -m tdhd_rl.protocol +experiment=study_tissue_image
     python -m tdhd_rl.protocol +experiment=study_needle +delay=hold_d3 strategy=fixed_s5,tdhd_needle_state
     python -m tdhd_rl.protocol --experiments study_needle,study_needle_calibration   # a row each
+    python -m tdhd_rl.protocol +experiment=study_tissue_rdt --calibration +experiment=study_tissue_rdt_calibration
 
 The overrides are ``tdhd_rl.evaluate``'s: the sweep is expanded as Hydra's basic sweeper expands
 it (the experiment's ``hydra.sweeper.params``, then the command line's), each job's folder is
@@ -13,6 +14,13 @@ the checkpoint's content, the env, the strategy, the seeds...). A finished cell'
 metrics' ``wall_s``; cells run before that was recorded give the time from their ``.hydra`` folder
 to their metrics.json, and say so. The time left is each missing cell's strategy's median wall
 time here (the median of every finished cell where that strategy has none), as one job.
+
+With ``--calibration <overrides>`` (the calibration sweep: the sweep's overrides without its
+``strategy``, with these in place of those of the same key) the fixed horizons the calibration
+sweeps are narrowed to each condition's s_best, chosen on that condition's finished calibration
+cells by the tables' rule (:func:`tdhd_rl.summarize._best_fixed`), and the report ends with the
+``tdhd_rl.evaluate`` command of each condition's cells still to run: the protocol's cheapest
+path (calibrate, then only s_best and the adaptive strategies on the evaluation seeds).
 """
 from __future__ import annotations
 
@@ -29,7 +37,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf, open_dict
 
 from tdhd_rl.evaluate import finished, run_cell, validate
-from tdhd_rl.summarize import markdown_table
+from tdhd_rl.summarize import _best_fixed, _stage_names, load_runs, markdown_table
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 COLUMN = "strategy"  # the tables' columns: one per strategy swept; the other swept keys are the rows
@@ -121,6 +129,90 @@ def cells(overrides: list[str]) -> list[Cell]:
     return out
 
 
+@dataclass
+class Condition:
+    """One condition of a sweep narrowed by its calibration (:func:`calibrated`)."""
+    overrides: list[str]  # the condition's overrides (the jobs' own, but the strategy and the experiment)
+    calibration: list[Cell]  # its calibration cells
+    s_best: str | None  # the strategy chosen on them; None until every one has finished
+    cells: list[Cell]  # its evaluation cells kept: s_best's (once chosen) and the strategies not calibrated
+    strategies: list[str]  # every strategy of the sweep, in its order
+
+
+def _key(override: str) -> str:
+    return override.partition("=")[0]
+
+
+def _condition(cell: Cell) -> tuple[str, ...]:
+    return tuple(sorted(o for o in cell.overrides if _key(o).lstrip("+~") not in (COLUMN, "experiment")))
+
+
+def calibration_overrides(overrides: list[str], calibration: list[str]) -> list[str]:
+    """The calibration sweep's overrides: ``overrides`` without the strategy, each replaced by the
+    one of ``calibration`` with the same key, then the rest of ``calibration``."""
+    given = {_key(o).lstrip("+~"): o for o in calibration}
+    kept = [given.pop(_key(o).lstrip("+~"), o) for o in overrides if _key(o).lstrip("+~") != COLUMN]
+    return kept + list(given.values())
+
+
+def calibrated(overrides: list[str], calibration: list[str]) -> list[Condition]:
+    """The sweep ``overrides`` narrowed by its calibration sweep (:func:`calibration_overrides`):
+    per condition, the evaluation cells of the strategies the calibration does not sweep and, once
+    every calibration cell of the condition has finished, the one of its best fixed horizon."""
+    found, cal = cells(overrides), cells(calibration_overrides(overrides, calibration))
+    swept = {c.value(COLUMN) for c in cal}
+    if not cal:
+        raise ValueError(f"the calibration overrides {calibration} describe no job.")
+    out = []
+    for condition in dict.fromkeys(_condition(c) for c in found):
+        ours = [c for c in found if _condition(c) == condition]
+        theirs = [c for c in cal if _condition(c) == condition]
+        if not theirs:
+            raise ValueError(f"the calibration sweep ({' '.join(calibration)}) has no cell of the condition "
+                             f"{' '.join(condition) or '(all)'}: its conditions are "
+                             f"{sorted({' '.join(_condition(c)) for c in cal})}.")
+        best = None
+        if all(c.state == "finished" for c in theirs):
+            runs = load_runs([c.out_dir for c in theirs])
+            chosen = _best_fixed(runs, _stage_names(runs)[0])
+            if chosen is None:
+                raise ValueError(f"the calibration cells of {' '.join(condition)} hold no fixed horizon: "
+                                 f"{sorted(c.value(COLUMN) for c in theirs)}.")
+            best = next(c.value(COLUMN) for c in theirs if c.out_dir == Path(chosen["dirs"][0]))
+        kept = [c for c in ours if c.value(COLUMN) not in swept or c.value(COLUMN) == best]
+        out.append(Condition(list(condition), theirs, best, kept, list(dict.fromkeys(c.value(COLUMN) for c in found))))
+    return out
+
+
+def calibrated_report(overrides: list[str], conditions: list[Condition]) -> str:
+    """:func:`report` of the cells :func:`calibrated` keeps, then s_best per condition and the
+    ``tdhd_rl.evaluate`` command of each condition's cells still to run."""
+    kept = [c for cond in conditions for c in cond.cells]
+    lines = [report(overrides, kept, conditions[0].strategies if conditions else None).rstrip("\n"), "",
+             "s_best per condition, chosen on its calibration cells (SR_e2e, then the stage rates, then the "
+             "shorter horizon):", ""]
+    rows, commands = [], []
+    for cond in conditions:
+        done = sum(c.state == "finished" for c in cond.calibration)
+        started = sum(c.state == "started" for c in cond.calibration)
+        todo = [c.value(COLUMN) for c in cond.cells if c.state != "finished"]
+        rows.append([" ".join(cond.overrides) or "(all)",
+                     f"{done} of {len(cond.calibration)}" + (f" ({started} started)" if started else ""),
+                     "not yet (calibration unfinished)" if cond.s_best is None else cond.s_best
+                     + ("" if any(c.value(COLUMN) == cond.s_best for c in cond.cells) else " (not in this sweep's strategies)"),
+                     ", ".join(todo) or "-"])
+        if todo:
+            named = {_key(o).lstrip("+~") for o in cond.overrides} | {COLUMN}
+            commands.append(" ".join(["python -m tdhd_rl.evaluate",
+                                      *(o for o in overrides if _key(o).lstrip("+~") not in named),
+                                      *cond.overrides, f"{COLUMN}={','.join(todo)}"]))
+    lines += markdown_table(["condition", "calibration cells finished", "s_best", "evaluation cells to run"], rows)
+    if commands:
+        lines += ["", "To run them (s_best's cell once the condition's calibration has finished):", "", "```bash",
+                  *commands, "```"]
+    return "\n".join(lines) + "\n"
+
+
 def time_left(found: list[Cell]) -> float | None:
     """Seconds of one job for the cells not finished: each at the median wall time of its
     strategy's finished cells (of every finished cell where its strategy has none); None where
@@ -149,16 +241,18 @@ def _entry(cell: Cell) -> str:
     return f"{100 * e2e['value']:.0f} (n = {e2e['trials']}{wall})"
 
 
-def report(overrides: list[str], found: list[Cell] | None = None) -> str:
+def report(overrides: list[str], found: list[Cell] | None = None, columns: list[str] | None = None) -> str:
     """The sweep's cells as markdown: a grid of SR_e2e (%) per swept condition and strategy
-    (``·``: to run), then the counts and the time left."""
+    (``·``: to run; the strategies in ``columns``' order where given, else the cells'), then the
+    counts and the time left."""
     found = cells(overrides) if found is None else found
     if not found:
         raise ValueError(f"the overrides {overrides} describe no job.")
     # rows: what varies between jobs other than the strategy; the experiment and the like are the same in all
     varies = {o.partition("=")[0] for c in found for o in c.overrides} - {COLUMN}
     same = {k for k in varies if len({c.value(k) for c in found}) == 1}
-    columns = list(dict.fromkeys(c.value(COLUMN) for c in found))
+    present = {c.value(COLUMN) for c in found}
+    columns = [c for c in dict.fromkeys([*(columns or []), *(c.value(COLUMN) for c in found)]) if c in present]
     rows: dict[str, dict] = {}
     for c in found:
         rows.setdefault(_row_label(c, same | {COLUMN}), {})[c.value(COLUMN)] = c
@@ -222,6 +316,10 @@ def main(argv=None) -> None:
                         help="comma-separated conf/experiment names: one row each (the overrides apply to each)")
     parser.add_argument("--out", type=Path, default=None, help="write the report here too (markdown)")
     parser.add_argument("--json", type=Path, default=None, help="each cell's overrides, folder, state and wall time")
+    parser.add_argument("--calibration", nargs="+", default=None, metavar="OVERRIDE",
+                        help="the calibration sweep's overrides in place of the sweep's (e.g. "
+                             "+experiment=study_needle_calibration): keep each condition's s_best of the fixed "
+                             "horizons it sweeps, and print the commands of the cells left")
     args = parser.parse_args(argv)
     if args.experiments:
         text = overview([e for e in args.experiments.split(",") if e], args.overrides)
@@ -231,8 +329,13 @@ def main(argv=None) -> None:
         return
     if not args.overrides:
         parser.error("name the sweep's overrides (e.g. +experiment=study_needle), or --experiments.")
-    found = cells(args.overrides)
-    text = report(args.overrides, found)
+    if args.calibration:
+        conditions = calibrated(args.overrides, args.calibration)
+        found = [c for cond in conditions for c in cond.cells]
+        text = calibrated_report(args.overrides, conditions)
+    else:
+        found = cells(args.overrides)
+        text = report(args.overrides, found)
     print(text, end="")
     if args.out:
         args.out.write_text(text)

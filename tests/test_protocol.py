@@ -91,3 +91,58 @@ def test_the_overview_has_a_row_per_experiment(tmp_path):
 def test_a_bad_override_is_an_error_not_a_state(tmp_path):
     with pytest.raises(ValueError, match="episodes"):
         cells(["+experiment=study_tissue_image_repeat", "episodes=-3", f"hydra.sweep.dir={tmp_path}"])
+
+
+def test_the_calibration_narrows_each_condition_to_its_s_best_and_prints_what_is_left(tmp_path, monkeypatch):
+    import tdhd_rl.protocol as protocol
+    from tdhd_rl.protocol import Cell, calibrated, calibrated_report, calibration_overrides
+    from tests.test_study import _cell
+
+    assert calibration_overrides(["+experiment=x", "+delay=d0", "strategy=a,b", "hydra.sweep.dir=/e"],
+                                 ["+experiment=x_cal", "hydra.sweep.dir=/c", "seed=7"]) == \
+        ["+experiment=x_cal", "+delay=d0", "hydra.sweep.dir=/c", "seed=7"]
+
+    def cell(root, delay, strategy, state):
+        return Cell([f"+delay={delay}", f"strategy={strategy}", "+experiment=e"], root / f"{delay}_{strategy}", root, state)
+
+    ev, cal = tmp_path / "eval", tmp_path / "cal"
+    calibration = [cell(cal, "d0", "fixed_s5", "finished"), cell(cal, "d0", "fixed_s25", "finished"),
+                   cell(cal, "hold_d3", "fixed_s5", "finished"), cell(cal, "hold_d3", "fixed_s25", "started")]
+    _cell(cal / "d0_fixed_s5", 5, 60, 100, split="calibration")
+    _cell(cal / "d0_fixed_s25", 25, 70, 100, split="calibration")  # d0: s = 25 is best on the calibration seeds
+    _cell(cal / "hold_d3_fixed_s5", 5, 90, 100, split="calibration")  # hold_d3: s = 25 has not finished
+    evaluation = [cell(ev, d, s, "finished" if (d, s) == ("d0", "tdhd") else "missing")
+                  for d in ("d0", "hold_d3") for s in ("fixed_s5", "fixed_s25", "tdhd")]
+    monkeypatch.setattr(protocol, "cells", lambda overrides: calibration if "+experiment=e_cal" in overrides else evaluation)
+
+    d0, held = calibrated(["+experiment=e"], ["+experiment=e_cal"])
+    assert (d0.overrides, d0.s_best, [c.value("strategy") for c in d0.cells]) == (["+delay=d0"], "fixed_s25", ["fixed_s25", "tdhd"])
+    assert (held.s_best, [c.value("strategy") for c in held.cells]) == (None, ["tdhd"])  # s_best not chosen yet
+    evaluation[2].metrics = {"rates": {"e2e": {"value": 0.5, "trials": 100}}}  # d0's TDHD has finished
+    text = calibrated_report(["+experiment=e", "hydra.sweep.dir=/e"], [d0, held])
+    assert "| +delay=d0 | 2 of 2 | fixed_s25 | fixed_s25 |" in text
+    assert "| +delay=hold_d3 | 1 of 2 (1 started) | not yet (calibration unfinished) | tdhd |" in text
+    assert "python -m tdhd_rl.evaluate +experiment=e hydra.sweep.dir=/e +delay=d0 strategy=fixed_s25\n" in text
+    assert "python -m tdhd_rl.evaluate +experiment=e hydra.sweep.dir=/e +delay=hold_d3 strategy=tdhd\n" in text
+
+    del evaluation[0:2]  # a sweep without d0's s_best: said, not run
+    assert "| +delay=d0 | 2 of 2 | fixed_s25 (not in this sweep's strategies) | - |" in \
+        calibrated_report(["+experiment=e"], calibrated(["+experiment=e"], ["+experiment=e_cal"]))
+
+    calibration[:] = calibration[2:]  # no calibration cell of d0
+    with pytest.raises(ValueError, match=r"no cell of the condition \+delay=d0"):
+        calibrated(["+experiment=e"], ["+experiment=e_cal"])
+
+
+def test_a_study_experiment_and_its_calibration_match_condition_by_condition(tmp_path, capsys):
+    from tdhd_rl.protocol import calibrated, main
+
+    sweep = ["+experiment=study_tissue_rdt", "+delay=d0", f"hydra.sweep.dir={tmp_path / 'e'}"]
+    conditions = calibrated(sweep, ["+experiment=study_tissue_rdt_calibration", f"hydra.sweep.dir={tmp_path / 'c'}"])
+    assert [" ".join(c.overrides) for c in conditions] == ["+delay=d0 +disturbances=none", "+delay=d0 +disturbances=eval"]
+    for c in conditions:  # nothing calibrated yet: the strategies the calibration does not sweep
+        assert c.s_best is None and len(c.calibration) == 5
+        assert [x.value("strategy") for x in c.cells] == ["tdhd_tissue_rdt", "temporal_ensemble"]
+    main([*sweep, "--calibration", "+experiment=study_tissue_rdt_calibration", f"hydra.sweep.dir={tmp_path / 'c'}"])
+    assert (f"python -m tdhd_rl.evaluate +experiment=study_tissue_rdt hydra.sweep.dir={tmp_path / 'e'} +delay=d0 "
+            "+disturbances=eval strategy=tdhd_tissue_rdt,temporal_ensemble") in capsys.readouterr().out
